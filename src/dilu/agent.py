@@ -1,0 +1,212 @@
+"""`DriverAgent`: the DiLu loop of describe, recall, reason and decode, composed from its parts."""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from dilu.config import DEFAULT_INTENTION
+from dilu.decode import ActionDecoder, FinalLineDecoder
+from dilu.describe.base import Descriptor
+from dilu.episode import StepCallback, run_episode
+from dilu.errors import ConfigError, LLMError
+from dilu.llm.base import LLMClient
+from dilu.memory.base import MemoryStore
+from dilu.policy import Policy
+from dilu.prompt import PromptBuilder
+from dilu.reflect.base import Reflector
+from dilu.types import (
+    Completion,
+    Decision,
+    DecisionPath,
+    DecodeStatus,
+    EpisodeResult,
+    GenerationSettings,
+    Message,
+    Recall,
+    Scene,
+)
+
+if TYPE_CHECKING:
+    from dilu.envs.base import Environment
+
+__all__ = ["DriverAgent"]
+
+logger = logging.getLogger(__name__)
+
+_REASK_SETTINGS = GenerationSettings(max_tokens=4, temperature=0.0)
+
+
+class DriverAgent(Policy):
+    """An LLM driver that recalls similar experiences and reasons before each decision.
+
+    Every component is injected and has a default; replace any one without touching
+    the others. The agent holds no global state, so several can live side by side.
+
+    Args:
+        llm: the chat model that reasons.
+        memory: the experience store to recall from; ``None`` drives zero-shot.
+        descriptor: scene-to-text; defaults to `HighwayDescriptor`.
+        decoder: text-to-action; defaults to `FinalLineDecoder` (one re-ask, then slow down).
+        reflector: turns crashed episodes into corrections (used by `learn`).
+        few_shot: how many experiences to recall into each prompt.
+        intention: the driving intention stated in every question.
+        prompt_builder: the prompt layout; defaults to `PromptBuilder(intention=intention)`.
+        generation: generation settings of the reasoning call.
+        min_recall_score: ignore recalled experiences scoring below this.
+        name: recorded with results; defaults to ``dilu-<model>-<k>shot``.
+    """
+
+    def __init__(
+        self,
+        llm: LLMClient,
+        memory: MemoryStore | None = None,
+        *,
+        descriptor: Descriptor | None = None,
+        decoder: ActionDecoder | None = None,
+        reflector: Reflector | None = None,
+        few_shot: int = 3,
+        intention: str = DEFAULT_INTENTION,
+        prompt_builder: PromptBuilder | None = None,
+        generation: GenerationSettings | None = None,
+        min_recall_score: float | None = None,
+        name: str | None = None,
+    ) -> None:
+        if few_shot < 0:
+            raise ConfigError(f"few_shot must be >= 0, got {few_shot}")
+        if not isinstance(llm, LLMClient):
+            raise ConfigError(
+                f"llm must be an LLMClient, got {type(llm).__name__}; wrap your model in a "
+                "subclass of dilu.LLMClient (see docs/interfaces/llm.md)"
+            )
+        if descriptor is None:
+            from dilu.describe.highway import HighwayDescriptor
+
+            descriptor = HighwayDescriptor()
+        self.llm = llm
+        self.memory = memory
+        self.descriptor = descriptor
+        self.decoder = decoder if decoder is not None else FinalLineDecoder()
+        self.reflector = reflector
+        self.few_shot = few_shot
+        self.prompt_builder = (
+            prompt_builder if prompt_builder is not None else PromptBuilder(intention=intention)
+        )
+        self.generation = generation
+        self.min_recall_score = min_recall_score
+        self.name = name or f"dilu-{llm.model_name}-{few_shot if memory else 0}shot"
+
+    @property
+    def intention(self) -> str:
+        """The driving intention stated in every question."""
+        return self.prompt_builder.intention
+
+    def recall(self, scene: Scene, key: str) -> list[Recall]:
+        """The experiences recalled for a scene, most similar first."""
+        if self.memory is None or self.few_shot == 0 or len(self.memory) == 0:
+            return []
+        return self.memory.search(key, self.few_shot, scene=scene, min_score=self.min_recall_score)
+
+    def decide(self, scene: Scene) -> Decision:
+        """Describe ``scene``, recall, ask the LLM and decode its answer.
+
+        LLM failures (timeouts, refused requests, bad answers) never raise here: the
+        decoder's fallback action is used and the error is recorded in the decision.
+        """
+        started = time.perf_counter()
+        timings: dict[str, float] = {}
+
+        t = time.perf_counter()
+        text = self.descriptor.describe(scene)
+        timings["describe"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        recalled = self.recall(scene, text.key)
+        timings["recall"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        messages = self.prompt_builder.build(text, [r.experience for r in recalled])
+        timings["prompt"] = time.perf_counter() - t
+
+        completions: list[Completion] = []
+        error: str | None = None
+        raw = ""
+        t = time.perf_counter()
+        try:
+            first = self.llm.complete(messages, self.generation)
+            completions.append(first)
+            raw = first.text
+        except LLMError as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            logger.warning("LLM call failed, falling back: %s", error)
+        timings["llm"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        if error is None:
+
+            def reask(reminder: str, choices: list[str]) -> str:
+                followup = [
+                    *messages,
+                    Message(role="assistant", content=raw),
+                    Message(role="user", content=reminder),
+                ]
+                settings = _REASK_SETTINGS.model_copy(update={"choices": choices})
+                completion = self.llm.complete(followup, settings)
+                completions.append(completion)
+                return completion.text
+
+            result = self.decoder.decode(raw, scene.available_actions, reask)
+            error = result.error if result.status is DecodeStatus.FALLBACK else None
+        else:
+            result = self.decoder.decode("", scene.available_actions, None)
+        timings["decode"] = time.perf_counter() - t - sum(c.latency_s for c in completions[1:])
+        _add_llm_timings(timings, completions)
+
+        return Decision(
+            action=result.action,
+            status=result.status,
+            path=DecisionPath.LLM,
+            scenario=text,
+            prompt=messages,
+            raw_text=raw,
+            reask_texts=result.reask_texts,
+            recalled_ids=[r.experience.id for r in recalled],
+            recalled_scores=[r.score for r in recalled],
+            latency_s=time.perf_counter() - started,
+            prompt_tokens=sum(c.prompt_tokens for c in completions),
+            completion_tokens=sum(c.completion_tokens for c in completions),
+            llm_calls=len(completions) + (1 if not completions and error else 0),
+            timings=timings,
+            error=error,
+        )
+
+    def run_episode(
+        self,
+        env: Environment,
+        seed: int | None = None,
+        *,
+        max_steps: int | None = None,
+        on_step: StepCallback | None = None,
+        frames: list[np.ndarray] | None = None,
+    ) -> EpisodeResult:
+        """Drive one episode; see `dilu.episode.run_episode`."""
+        return run_episode(self, env, seed, max_steps=max_steps, on_step=on_step, frames=frames)
+
+    def learn(self, env: Environment, seeds: Sequence[int], **kwargs: Any) -> Any:
+        """Run learning episodes and grow the memory; see `dilu.learning.learn`."""
+        from dilu.learning import learn
+
+        return learn(self, env, seeds, **kwargs)
+
+
+def _add_llm_timings(timings: dict[str, float], completions: Sequence[Completion]) -> None:
+    prompt_s = [c.prompt_seconds for c in completions if c.prompt_seconds is not None]
+    if prompt_s:
+        timings["llm_prompt"] = sum(prompt_s)
+        timings["llm_generate"] = max(0.0, sum(c.latency_s for c in completions) - sum(prompt_s))
+    if len(completions) > 1:
+        timings["llm_reask"] = sum(c.latency_s for c in completions[1:])

@@ -1,0 +1,7 @@
+"""``python -m dilu.cli``."""
+
+import sys
+
+from dilu.cli import main
+
+sys.exit(main())

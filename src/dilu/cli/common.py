@@ -1,0 +1,156 @@
+"""Arguments and builders shared by the sub-commands: which LLM, which memory, which setting."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from dilu.config import SETTINGS, HighwaySetting, resolve_setting
+from dilu.errors import ConfigError
+from dilu.llm.base import LLMClient
+from dilu.memory.base import MemoryStore
+
+__all__ = [
+    "add_llm_arguments",
+    "add_memory_arguments",
+    "add_setting_arguments",
+    "build_llm",
+    "build_memory",
+    "build_setting",
+    "llm_description",
+    "write_json",
+]
+
+
+def add_setting_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--setting`` and ``--env-id``."""
+    parser.add_argument(
+        "--setting",
+        default="lane-4-density-2",
+        help=f"environment setting: one of {', '.join(SETTINGS)} or any lane-L-density-D",
+    )
+    parser.add_argument(
+        "--env-id",
+        choices=["highway-v0", "highway-fast-v0"],
+        default=None,
+        help="highway-env id (default: the setting's, highway-v0 as in the protocol)",
+    )
+
+
+def build_setting(args: argparse.Namespace) -> HighwaySetting:
+    """The setting the arguments name."""
+    setting = resolve_setting(args.setting)
+    if args.env_id:
+        setting = setting.with_env(args.env_id)
+    return setting
+
+
+def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
+    """Options choosing and configuring the LLM backend."""
+    g = parser.add_argument_group("LLM")
+    g.add_argument(
+        "--llm",
+        choices=["embedded", "openai"],
+        default="embedded",
+        help="embedded: the in-process llama.cpp model (default, offline); "
+        "openai: any OpenAI-compatible server (OpenAI, vLLM, Ollama, llama.cpp server)",
+    )
+    g.add_argument("--base-url", default="http://127.0.0.1:8000/v1", help="server URL (openai)")
+    g.add_argument("--model", default=None, help="model name on the server (openai)")
+    g.add_argument(
+        "--api-key-env",
+        default="OPENAI_API_KEY",
+        help="environment variable holding the API key (openai); the key is never written",
+    )
+    g.add_argument("--model-path", default=None, help="GGUF file for the embedded model")
+    g.add_argument("--temperature", type=float, default=0.0)
+    g.add_argument("--max-tokens", type=int, default=None, help="most tokens per answer")
+    g.add_argument("--timeout", type=float, default=60.0, help="seconds per request (openai)")
+
+
+def build_llm(args: argparse.Namespace) -> LLMClient:
+    """The LLM client the arguments describe."""
+    if args.llm == "openai":
+        from dilu.llm.openai_compat import OpenAICompatibleClient
+
+        if not args.model:
+            raise ConfigError("--llm openai needs --model NAME (the model name on the server)")
+        kwargs: dict[str, Any] = {
+            "api_key_env": args.api_key_env,
+            "temperature": args.temperature,
+            "timeout": args.timeout,
+        }
+        if args.max_tokens:
+            kwargs["max_tokens"] = args.max_tokens
+        return OpenAICompatibleClient(args.base_url, args.model, **kwargs)
+    from dilu.llm.llama_cpp import LlamaCppClient
+
+    kwargs = {"temperature": args.temperature}
+    if args.max_tokens:
+        kwargs["max_tokens"] = args.max_tokens
+    return LlamaCppClient(args.model_path, **kwargs)
+
+
+def llm_description(args: argparse.Namespace) -> dict[str, Any]:
+    """The LLM options as recorded in a run's configuration: never the key itself."""
+    if args.llm == "openai":
+        return {
+            "backend": "openai",
+            "base_url": args.base_url,
+            "model": args.model,
+            "api_key_env": args.api_key_env,
+            "api_key_set": bool(os.environ.get(args.api_key_env or "")),
+            "temperature": args.temperature,
+            "max_tokens": args.max_tokens,
+        }
+    return {
+        "backend": "embedded",
+        "model_path": args.model_path,
+        "temperature": args.temperature,
+        "max_tokens": args.max_tokens,
+    }
+
+
+def add_memory_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--memory`` and ``--few-shot``."""
+    g = parser.add_argument_group("memory")
+    g.add_argument(
+        "--memory",
+        default="seed",
+        help="experience store directory, 'seed' for the five shipped seed experiences "
+        "(default), or 'none' to drive zero-shot",
+    )
+    g.add_argument("--few-shot", type=int, default=3, help="experiences recalled per decision")
+
+
+def build_memory(args: argparse.Namespace) -> MemoryStore | None:
+    """The memory store the arguments name, or ``None`` for zero-shot."""
+    if args.memory == "none" or args.few_shot == 0:
+        return None
+    from dilu.memory import FaissMemoryStore, load_seed_experiences
+
+    if args.memory == "seed":
+        store = FaissMemoryStore()
+        store.add(load_seed_experiences())
+        return store
+    path = Path(args.memory)
+    if not path.exists():
+        raise ConfigError(
+            f"memory directory {path} does not exist; create one with 'dilu memory init {path}' "
+            "or pass --memory seed"
+        )
+    return FaissMemoryStore.open(path)
+
+
+def write_json(path: Path, data: Any) -> None:
+    """Write ``data`` as indented JSON, atomically (write aside, then rename)."""
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    with open(tmp, "w", encoding="utf-8") as f:
+        json.dump(data, f, indent=2, default=str)
+        f.write("\n")
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)

@@ -1,0 +1,186 @@
+"""``dilu drive``: run episodes with a DiLu agent and write every decision to a directory."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import sys
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dilu.cli.common import (
+    add_llm_arguments,
+    add_memory_arguments,
+    add_setting_arguments,
+    build_llm,
+    build_memory,
+    build_setting,
+    llm_description,
+    write_json,
+)
+from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS
+from dilu.errors import ConfigError
+from dilu.types import EpisodeResult, StepRecord
+from dilu.versions import package_versions
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``dilu drive``."""
+    p = sub.add_parser(
+        "drive",
+        help="drive episodes with a DiLu agent",
+        description="Drive episodes with a DiLu agent. With no options: one protocol episode "
+        "on lane-4-density-2 with the embedded model and the five seed experiences.",
+    )
+    add_setting_arguments(p)
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=[PROTOCOL_SEEDS[0]],
+        help=f"environment seeds, one episode each (default: {PROTOCOL_SEEDS[0]})",
+    )
+    p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
+    p.add_argument("--out", default=None, help="output directory (default: runs/drive-<time>)")
+    p.add_argument("--video", action="store_true", help="write an mp4 of each episode")
+    p.add_argument("--intention", default=DEFAULT_INTENTION, help="the driving intention")
+    p.add_argument(
+        "--risk-facts",
+        action="store_true",
+        help="add gaps, closing speeds and time to collision to the description",
+    )
+    p.add_argument("--quiet", action="store_true", help="print only each episode's result")
+    add_llm_arguments(p)
+    add_memory_arguments(p)
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``dilu drive``."""
+    from dilu.agent import DriverAgent
+    from dilu.describe.highway import HighwayDescriptor
+    from dilu.envs.highway import HighwayEnvironment
+
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    setting = build_setting(args)
+    stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+    out = Path(args.out) if args.out else Path("runs") / f"drive-{stamp}"
+    out.mkdir(parents=True, exist_ok=True)
+
+    llm = build_llm(args)
+    memory = build_memory(args)
+    agent = DriverAgent(
+        llm,
+        memory,
+        descriptor=HighwayDescriptor(risk_facts=args.risk_facts),
+        few_shot=args.few_shot,
+        intention=args.intention,
+    )
+    config: dict[str, Any] = {
+        "command": "drive",
+        "started_at": stamp,
+        "setting": setting.model_dump(mode="json"),
+        "seeds": args.seeds,
+        "max_steps": args.max_steps,
+        "agent": agent.name,
+        "few_shot": args.few_shot,
+        "memory": args.memory,
+        "memory_size": len(memory) if memory is not None else 0,
+        "intention": args.intention,
+        "risk_facts": args.risk_facts,
+        "llm": llm_description(args),
+        "python": platform.python_version(),
+        "versions": package_versions(),
+    }
+    write_json(out / "config.json", config)
+
+    summaries: list[dict[str, Any]] = []
+    env = HighwayEnvironment(setting, render=args.video)
+    limit = args.max_steps or setting.decisions
+    try:
+        with open(out / "decisions.jsonl", "a", encoding="utf-8") as log:
+            for seed in args.seeds:
+                frames: list[np.ndarray] | None = [] if args.video else None
+
+                def on_step(record: StepRecord, seed: int = seed) -> None:
+                    line = {"seed": seed, **record.model_dump(mode="json")}
+                    log.write(json.dumps(line) + "\n")
+                    log.flush()
+                    if not args.quiet:
+                        d = record.decision
+                        print(
+                            f"  seed {seed} step {record.step + 1:>2}/{limit} "
+                            f"{d.action.name:<10} ({d.status.value}) {d.latency_s:5.2f} s"
+                            f"{'  CRASH' if record.crashed else ''}",
+                            flush=True,
+                        )
+
+                result = agent.run_episode(env, seed, max_steps=args.max_steps, on_step=on_step,
+                                           frames=frames)
+                summary = _summary(result)
+                summaries.append(summary)
+                print(
+                    f"seed {seed}: success steps {result.success_steps}/{limit}, "
+                    f"{result.outcome.value}" + (f" ({result.error})" if result.error else ""),
+                    flush=True,
+                )
+                if frames:
+                    from dilu.eval.video import write_video
+
+                    path = write_video(frames, out / f"episode-{seed}.mp4",
+                                       fps=setting.policy_frequency)
+                    print(f"  video: {path}")
+    finally:
+        env.close()
+        llm.close()
+    write_json(out / "summary.json", {"episodes": summaries, **_aggregate(summaries)})
+    print(f"results written to {out}")
+    return 1 if any(s["outcome"] == "error" for s in summaries) else 0
+
+
+def _summary(result: EpisodeResult) -> dict[str, Any]:
+    latencies = [s.decision.latency_s for s in result.steps]
+    statuses = [s.decision.status.value for s in result.steps]
+    return {
+        "episode_id": result.episode_id,
+        "seed": result.seed,
+        "setting": result.setting,
+        "success_steps": result.success_steps,
+        "outcome": result.outcome.value,
+        "crashed": result.crashed,
+        "error": result.error,
+        "decisions": len(result.steps),
+        "mean_speed_mps": statistics.fmean(s.scene.ego.speed for s in result.steps)
+        if result.steps
+        else None,
+        "latency_p50_s": statistics.median(latencies) if latencies else None,
+        "decode": {k: statuses.count(k) for k in ("parsed", "reasked", "fallback")},
+        "prompt_tokens": sum(s.decision.prompt_tokens for s in result.steps),
+        "completion_tokens": sum(s.decision.completion_tokens for s in result.steps),
+        "wall_seconds": result.wall_seconds,
+    }
+
+
+def _aggregate(summaries: list[dict[str, Any]]) -> dict[str, Any]:
+    n = len(summaries)
+    return {
+        "episodes_run": n,
+        "success_rate": sum(s["outcome"] == "completed" for s in summaries) / n if n else None,
+        "median_success_steps": statistics.median(s["success_steps"] for s in summaries)
+        if n
+        else None,
+    }
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from dilu.cli import main
+
+    sys.exit(main(["drive", *sys.argv[1:]]))

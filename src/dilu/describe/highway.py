@@ -1,0 +1,252 @@
+"""The paper's scene description for highways: lanes, the ego, and its nearest neighbours.
+
+The description is what the LLM reads; the key is a short fixed-order digest of the
+same facts that fits a small text embedder's window.
+"""
+
+from __future__ import annotations
+
+import math
+
+from dilu.describe.base import Descriptor
+from dilu.describe.neighbours import SLOTS, Neighbour, Slot, find_neighbours, slot_lane
+from dilu.errors import ConfigError
+from dilu.types import Action, ScenarioText, Scene, VehicleState
+
+__all__ = ["HighwayDescriptor", "actions_text", "lane_words"]
+
+_ORDINALS = (
+    "first",
+    "second",
+    "third",
+    "fourth",
+    "fifth",
+    "sixth",
+    "seventh",
+    "eighth",
+    "ninth",
+    "tenth",
+)
+
+# Headings beyond this (rad, about 1.1 degrees) mean the vehicle is moving across lanes.
+_DRIFT_HEADING = 0.02
+
+_SIDE_OF: dict[Slot, str] = {
+    "ahead": "your lane",
+    "behind": "your lane",
+    "left_ahead": "the lane to your left",
+    "left_behind": "the lane to your left",
+    "right_ahead": "the lane to your right",
+    "right_behind": "the lane to your right",
+}
+
+_KEY_NAME: dict[Slot, str] = {
+    "ahead": "ahead",
+    "behind": "behind",
+    "left_ahead": "left ahead",
+    "left_behind": "left behind",
+    "right_ahead": "right ahead",
+    "right_behind": "right behind",
+}
+
+
+def _ordinal(n: int) -> str:
+    return _ORDINALS[n - 1] if n <= len(_ORDINALS) else f"{n}th"
+
+
+def lane_words(lane: int, lanes_count: int) -> str:
+    """Name a lane in words, counting from the nearer edge of the road.
+
+    Lane 0 is the leftmost. Examples for four lanes: "the leftmost lane",
+    "the second lane from the left", "the second lane from the right",
+    "the rightmost lane". The centre lane of an odd count is "the middle lane".
+
+    Args:
+        lane: the lane number, 0 being the leftmost.
+        lanes_count: how many lanes the road has.
+
+    Raises:
+        ConfigError: ``lanes_count`` is below 1 or ``lane`` is not on the road.
+    """
+    if lanes_count < 1:
+        raise ConfigError(f"lanes_count must be at least 1, got {lanes_count}")
+    if not 0 <= lane < lanes_count:
+        raise ConfigError(
+            f"lane {lane} is not on a {lanes_count}-lane road (use 0 to {lanes_count - 1})"
+        )
+    if lanes_count == 1:
+        return "the only lane"
+    if lane == 0:
+        return "the leftmost lane"
+    if lane == lanes_count - 1:
+        return "the rightmost lane"
+    from_left = lane + 1
+    from_right = lanes_count - lane
+    if from_left == from_right:
+        return "the middle lane"
+    if from_left < from_right:
+        return f"the {_ordinal(from_left)} lane from the left"
+    return f"the {_ordinal(from_right)} lane from the right"
+
+
+def actions_text(actions: list[Action]) -> str:
+    """List actions one per line with id, label and meaning, in id order.
+
+    Example line: ``4 SLOWER: decelerate to the next lower speed level``.
+    """
+    return "\n".join(f"{a.value} {a.label}: {a.meaning}" for a in sorted(set(actions)))
+
+
+def _num(value: float, digits: int) -> str:
+    # Adding 0.0 turns a rounded -0.0 into 0.0, so the text never shows "-0".
+    return f"{round(value, digits) + 0.0:.{digits}f}"
+
+
+def _drift(v: VehicleState) -> str | None:
+    if v.heading <= -_DRIFT_HEADING:
+        return "left"
+    if v.heading >= _DRIFT_HEADING:
+        return "right"
+    return None
+
+
+def _risk_sentence(n: Neighbour) -> str:
+    gap = f"Gap {_num(n.gap_m, 0)} m"
+    if n.closing_speed_mps > 0 and n.ttc_s is not None:
+        return (
+            f"{gap}, closing at {_num(n.closing_speed_mps, 1)} m/s, "
+            f"time to collision {_num(n.ttc_s, 1)} s."
+        )
+    return f"{gap}, not closing ({_num(-n.closing_speed_mps, 1)} m/s opening)."
+
+
+class HighwayDescriptor(Descriptor):
+    """Describes a highway scene the way the DiLu paper does, compactly.
+
+    The description gives the road's lanes, the ego's lane, speed and
+    acceleration, and the nearest vehicle ahead and behind in the ego's lane and
+    in each adjacent lane within ``perception_distance``, saying so when a slot is
+    empty. Distances are centre to centre, in whole metres; speeds and
+    accelerations have one decimal.
+
+    The key holds the same facts in a fixed slot order with no vehicle ids (ids
+    say nothing about the situation and would make similar scenes look
+    different). It ignores ``risk_facts``, so keys stay comparable between
+    descriptors that differ only in that option.
+
+    Args:
+        perception_distance: how far ahead and behind to look (m).
+        risk_facts: also state gap, closing speed and time to collision per
+            neighbour. The paper leaves these out, so the default is off.
+
+    Raises:
+        ConfigError: ``perception_distance`` is not a positive finite number.
+    """
+
+    def __init__(self, perception_distance: float = 100.0, risk_facts: bool = False) -> None:
+        if not (perception_distance > 0 and math.isfinite(perception_distance)):
+            raise ConfigError(
+                "perception_distance must be a positive number of metres, "
+                f"got {perception_distance!r}"
+            )
+        self.perception_distance = float(perception_distance)
+        self.risk_facts = risk_facts
+
+    def __repr__(self) -> str:
+        return (
+            f"HighwayDescriptor(perception_distance={self.perception_distance!r}, "
+            f"risk_facts={self.risk_facts!r})"
+        )
+
+    def describe(self, scene: Scene) -> ScenarioText:
+        """Describe ``scene``: full description, available actions, and memory key.
+
+        Raises:
+            ConfigError: the ego's lane is not on the scene's road.
+        """
+        neighbours = find_neighbours(scene, self.perception_distance)
+        return ScenarioText(
+            description=self._description(scene, neighbours),
+            actions=actions_text(scene.available_actions),
+            key=self._key(scene, neighbours),
+        )
+
+    def _description(self, scene: Scene, neighbours: dict[Slot, Neighbour | None]) -> str:
+        ego = scene.ego
+        n = scene.lanes_count
+        lane_name = lane_words(ego.lane, n)
+        road = "a one-lane road" if n == 1 else f"a {n}-lane highway"
+        lines = [
+            f"You drive on {road}, in {lane_name} "
+            f"(lanes are numbered 0 to {n - 1} from the left; you are in lane {ego.lane})."
+        ]
+        ego_line = (
+            f"Your speed is {_num(ego.speed, 1)} m/s, "
+            f"acceleration {_num(ego.acceleration, 1)} m/s², "
+            f"position {_num(ego.x, 0)} m along the road."
+        )
+        level = scene.ego_speed_level
+        if scene.speed_levels and level is not None and 0 <= level < len(scene.speed_levels):
+            ego_line += (
+                f" Your target speed is level {level + 1} of {len(scene.speed_levels)} "
+                f"({_num(scene.speed_levels[level], 1)} m/s)."
+            )
+        drift = _drift(ego)
+        if drift is not None:
+            ego_line += f" You are moving towards the {drift}."
+        lines.append(ego_line)
+        lines.append(f"Vehicles within {_num(self.perception_distance, 0)} m:")
+        for slot in SLOTS:
+            lines.append("- " + self._slot_sentence(scene, slot, neighbours[slot]))
+        return "\n".join(lines)
+
+    def _slot_sentence(self, scene: Scene, slot: Slot, neighbour: Neighbour | None) -> str:
+        direction = "behind" if slot.endswith("behind") else "ahead"
+        place = _SIDE_OF[slot]
+        if slot_lane(scene, slot) is None:
+            side = "left" if slot.startswith("left") else "right"
+            return f"No lane to your {side}, so nothing {direction} there."
+        if neighbour is None:
+            return (
+                f"No vehicle {direction} in {place} within {_num(self.perception_distance, 0)} m."
+            )
+        v = neighbour.vehicle
+        text = (
+            f"Vehicle {v.id} in {place}, {_num(neighbour.distance_m, 0)} m {direction}: "
+            f"speed {_num(v.speed, 1)} m/s, acceleration {_num(v.acceleration, 1)} m/s²."
+        )
+        drift = _drift(v)
+        if drift is not None:
+            text += f" It is moving towards the {drift}."
+        if self.risk_facts:
+            text += " " + _risk_sentence(neighbour)
+        return text
+
+    def _key(self, scene: Scene, neighbours: dict[Slot, Neighbour | None]) -> str:
+        ego = scene.ego
+        ego_part = (
+            f"ego lane {ego.lane + 1} of {scene.lanes_count} speed {_num(ego.speed, 1)} "
+            f"acc {_num(ego.acceleration, 1)}"
+        )
+        drift = _drift(ego)
+        if drift is not None:
+            ego_part += f" moving {drift}"
+        parts = [f"lanes {scene.lanes_count}", ego_part]
+        for slot in SLOTS:
+            name = _KEY_NAME[slot]
+            neighbour = neighbours[slot]
+            if slot_lane(scene, slot) is None:
+                parts.append(f"{name} no lane")
+            elif neighbour is None:
+                parts.append(f"{name} none")
+            else:
+                v = neighbour.vehicle
+                part = (
+                    f"{name} {_num(neighbour.distance_m, 0)} m speed {_num(v.speed, 1)} "
+                    f"acc {_num(v.acceleration, 1)}"
+                )
+                drift = _drift(v)
+                if drift is not None:
+                    part += f" moving {drift}"
+                parts.append(part)
+        return " | ".join(parts)

@@ -1,0 +1,67 @@
+"""Building the chat prompt: fixed instructions, few-shot experiences, then the current question.
+
+The fixed text comes first and never changes within an episode, so backends that
+cache a prompt prefix (llama.cpp, vLLM) process it once.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from dilu.config import DEFAULT_INTENTION
+from dilu.decode import DECISION_PREFIX
+from dilu.types import Experience, Message, ScenarioText
+
+__all__ = ["DEFAULT_SYSTEM_PROMPT", "PromptBuilder"]
+
+DEFAULT_SYSTEM_PROMPT = f"""\
+You are the driver of the ego car on a multi-lane highway. Once per second you pick one \
+meta-action for the ego car.
+Each question gives: the road and the nearby vehicles (positions are along the road; \
+"ahead" and "behind" are relative to you), the actions available now with their ids, \
+and your driving intention.
+Reason step by step and briefly: look at the vehicle ahead in your lane and its speed, \
+decide whether keeping or raising your speed is safe, and check the neighbouring lanes \
+before any lane change. Never pick an action that is not listed.
+End your answer with one line of exactly this form:
+{DECISION_PREFIX} <action id>"""
+
+
+class PromptBuilder:
+    """Makes the messages for one decision.
+
+    Order: the system text; then one (question, answer) pair per recalled
+    experience, the least similar first so that the most similar sits right
+    before the current question; then the current question. The same inputs
+    always give the same messages.
+
+    Args:
+        system_prompt: the fixed instructions.
+        intention: the driving intention stated in every question.
+    """
+
+    def __init__(
+        self, system_prompt: str = DEFAULT_SYSTEM_PROMPT, intention: str = DEFAULT_INTENTION
+    ) -> None:
+        self.system_prompt = system_prompt
+        self.intention = intention
+
+    def question(self, scenario: str, actions: str) -> str:
+        """The user message for one scenario."""
+        return (
+            f"{scenario.strip()}\n\nAvailable actions:\n{actions.strip()}\n\n"
+            f"Driving intention: {self.intention}"
+        )
+
+    def build(self, scenario: ScenarioText, recalled: Sequence[Experience] = ()) -> list[Message]:
+        """Return the messages for ``scenario`` with ``recalled`` given most similar first."""
+        messages = [Message(role="system", content=self.system_prompt)]
+        for exp in reversed(recalled):
+            messages.append(
+                Message(role="user", content=self.question(exp.scenario, exp.actions or ""))
+            )
+            messages.append(Message(role="assistant", content=exp.reasoning.strip()))
+        messages.append(
+            Message(role="user", content=self.question(scenario.description, scenario.actions))
+        )
+        return messages

@@ -1,0 +1,1 @@
+"""Reflection: turning crashed episodes into corrected experiences."""

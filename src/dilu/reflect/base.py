@@ -1,0 +1,49 @@
+"""The `Reflector` interface: an episode in, corrected experiences out."""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from dilu.types import EpisodeResult, Experience
+
+__all__ = ["Rejection", "Reflection", "Reflector"]
+
+
+class Rejection(BaseModel):
+    """A candidate memory that was not stored, and why.
+
+    Attributes:
+        step: the decision the candidate was about.
+        reason: why it was rejected (machine-readable, e.g. ``unparsed``, ``unavailable-action``,
+            ``repeats-faulty-action``, ``teacher-unsafe``, ``declined``).
+        detail: human-readable detail.
+        raw_text: the reflection text, if an LLM wrote one.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+
+    step: int
+    reason: str
+    detail: str = ""
+    raw_text: str = ""
+
+
+class Reflection(BaseModel):
+    """What a reflector made of one episode."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    episode_id: str
+    blamed_steps: list[int] = Field(default_factory=list)
+    experiences: list[Experience] = Field(default_factory=list)
+    rejected: list[Rejection] = Field(default_factory=list)
+
+
+class Reflector(ABC):
+    """Works out what went wrong in a crashed episode and writes corrected experiences."""
+
+    @abstractmethod
+    def reflect(self, episode: EpisodeResult) -> Reflection:
+        """Return corrections for ``episode`` (none when it did not crash)."""

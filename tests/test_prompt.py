@@ -1,0 +1,28 @@
+from dilu.prompt import PromptBuilder
+from dilu.types import Action, Experience, ExperienceKind, Provenance, ScenarioText
+
+
+def _exp(i):
+    return Experience(
+        key=f"k{i}", scenario=f"scenario {i}", actions="1 IDLE", reasoning=f"reason {i}",
+        action=Action.IDLE, kind=ExperienceKind.SEED, provenance=Provenance(source="seed"),
+    )
+
+
+def test_layout_and_order():
+    b = PromptBuilder(intention="Get there fast but safely.")
+    text = ScenarioText(description="now", actions="4 SLOWER: slow", key="k")
+    msgs = b.build(text, [_exp(1), _exp(2)])  # most similar first
+    assert [m.role for m in msgs] == ["system", "user", "assistant", "user", "assistant", "user"]
+    assert "scenario 2" in msgs[1].content and "reason 2" == msgs[2].content
+    assert "scenario 1" in msgs[3].content  # the most similar sits right before the question
+    assert msgs[-1].content.startswith("now") and "Get there fast" in msgs[-1].content
+    assert "Final decision:" in msgs[0].content
+
+
+def test_same_inputs_same_prompt_and_fixed_prefix():
+    b = PromptBuilder()
+    t1 = ScenarioText(description="a", actions="1 IDLE", key="a")
+    t2 = ScenarioText(description="b", actions="1 IDLE", key="b")
+    assert b.build(t1, [_exp(1)]) == b.build(t1, [_exp(1)])
+    assert b.build(t1)[0] == b.build(t2)[0]
