@@ -14,11 +14,13 @@ from dilu.decode import ActionDecoder, FinalLineDecoder
 from dilu.describe.base import Descriptor
 from dilu.episode import StepCallback, run_episode
 from dilu.errors import ConfigError, LLMError
+from dilu.fast_path import FastPath
 from dilu.llm.base import LLMClient
 from dilu.memory.base import MemoryStore
 from dilu.policy import Policy
 from dilu.prompt import PromptBuilder
 from dilu.reflect.base import Reflector
+from dilu.safety import SafetyGuard
 from dilu.types import (
     Completion,
     Decision,
@@ -58,6 +60,10 @@ class DriverAgent(Policy):
         prompt_builder: the prompt layout; defaults to `PromptBuilder(intention=intention)`.
         generation: generation settings of the reasoning call.
         min_recall_score: ignore recalled experiences scoring below this.
+        fast_path: act directly on close, agreeing experiences without asking the LLM;
+            ``True`` uses `FastPath()` defaults. Off by default.
+        safety: veto plainly unsafe actions with a physics check before they run;
+            ``True`` uses `SafetyGuard()` (the teacher's tests). Off by default.
         name: recorded with results; defaults to ``dilu-<model>-<k>shot``.
     """
 
@@ -74,6 +80,8 @@ class DriverAgent(Policy):
         prompt_builder: PromptBuilder | None = None,
         generation: GenerationSettings | None = None,
         min_recall_score: float | None = None,
+        fast_path: FastPath | bool | None = None,
+        safety: SafetyGuard | bool | None = None,
         name: str | None = None,
     ) -> None:
         if few_shot < 0:
@@ -98,6 +106,8 @@ class DriverAgent(Policy):
         )
         self.generation = generation
         self.min_recall_score = min_recall_score
+        self.fast_path = FastPath() if fast_path is True else (fast_path or None)
+        self.safety = SafetyGuard() if safety is True else (safety or None)
         self.name = name or f"dilu-{llm.model_name}-{few_shot if memory else 0}shot"
 
     @property
@@ -106,10 +116,16 @@ class DriverAgent(Policy):
         return self.prompt_builder.intention
 
     def recall(self, scene: Scene, key: str) -> list[Recall]:
-        """The experiences recalled for a scene, most similar first."""
-        if self.memory is None or self.few_shot == 0 or len(self.memory) == 0:
+        """The experiences recalled for a scene, most similar first.
+
+        With the fast path on, at least its ``min_agree`` experiences are recalled.
+        """
+        k = self.few_shot
+        if self.fast_path is not None:
+            k = max(k, self.fast_path.min_agree)
+        if self.memory is None or k == 0 or len(self.memory) == 0:
             return []
-        return self.memory.search(key, self.few_shot, scene=scene, min_score=self.min_recall_score)
+        return self.memory.search(key, k, scene=scene, min_score=self.min_recall_score)
 
     def decide(self, scene: Scene) -> Decision:
         """Describe ``scene``, recall, ask the LLM and decode its answer.
@@ -127,6 +143,26 @@ class DriverAgent(Policy):
         t = time.perf_counter()
         recalled = self.recall(scene, text.key)
         timings["recall"] = time.perf_counter() - t
+
+        if self.fast_path is not None:
+            familiar = self.fast_path.choose(recalled, scene.available_actions)
+            if familiar is not None:
+                top = recalled[0].experience
+                return self._guarded(
+                    scene,
+                    Decision(
+                        action=familiar,
+                        status=DecodeStatus.PARSED,
+                        path=DecisionPath.MEMORY,
+                        scenario=text,
+                        raw_text=top.reasoning,
+                        recalled_ids=[r.experience.id for r in recalled],
+                        recalled_scores=[r.score for r in recalled],
+                        timings=timings,
+                    ),
+                    started,
+                )
+        recalled = recalled[: self.few_shot]
 
         t = time.perf_counter()
         messages = self.prompt_builder.build(text, [r.experience for r in recalled])
@@ -166,7 +202,7 @@ class DriverAgent(Policy):
         timings["decode"] = time.perf_counter() - t - sum(c.latency_s for c in completions[1:])
         _add_llm_timings(timings, completions)
 
-        return Decision(
+        decision = Decision(
             action=result.action,
             status=result.status,
             path=DecisionPath.LLM,
@@ -176,13 +212,27 @@ class DriverAgent(Policy):
             reask_texts=result.reask_texts,
             recalled_ids=[r.experience.id for r in recalled],
             recalled_scores=[r.score for r in recalled],
-            latency_s=time.perf_counter() - started,
             prompt_tokens=sum(c.prompt_tokens for c in completions),
             completion_tokens=sum(c.completion_tokens for c in completions),
             llm_calls=len(completions) + (1 if not completions and error else 0),
             timings=timings,
             error=error,
         )
+        return self._guarded(scene, decision, started)
+
+    def _guarded(self, scene: Scene, decision: Decision, started: float) -> Decision:
+        """Apply the safety guard, if any, and stamp the total latency."""
+        if self.safety is not None:
+            t = time.perf_counter()
+            veto = self.safety.review(scene, decision.action)
+            decision.timings["safety"] = time.perf_counter() - t
+            if veto is not None:
+                decision.proposed_action = veto.proposed
+                decision.action = veto.replacement
+                decision.vetoed = True
+                decision.veto_reason = veto.reason
+        decision.latency_s = time.perf_counter() - started
+        return decision
 
     def run_episode(
         self,

@@ -111,6 +111,9 @@ def _drift(v: VehicleState) -> str | None:
 
 
 def _risk_sentence(n: Neighbour) -> str:
+    if n.gap_m <= 0 and n.slot not in ("ahead", "behind"):
+        # Overlapping in the next lane is no collision course, only a blocked lane change.
+        return f"Side by side with you, overlapping by {_num(-n.gap_m, 0)} m."
     gap = f"Gap {_num(n.gap_m, 0)} m"
     if n.closing_speed_mps > 0 and n.ttc_s is not None:
         return (

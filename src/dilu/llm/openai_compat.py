@@ -359,6 +359,18 @@ class OpenAICompatibleClient(LLMClient):
     ) -> None:
         self.close()
 
+    async def __aenter__(self) -> OpenAICompatibleClient:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.aclose()
+        self.close()
+
     def __repr__(self) -> str:
         return (
             f"{type(self).__name__}(base_url={self._display_url!r}, model={self._model!r}, "

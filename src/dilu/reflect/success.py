@@ -10,6 +10,7 @@ import re
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from dilu.reflect.base import Reflection, Rejection
 from dilu.types import (
     DecisionPath,
     DecodeStatus,
@@ -20,7 +21,6 @@ from dilu.types import (
     Provenance,
     StepRecord,
 )
-from dilu.reflect.base import Reflection, Rejection
 
 __all__ = ["SuccessSampler"]
 
@@ -47,9 +47,9 @@ class SuccessSampler(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    every: int | None = Field(5, ge=1)
+    every: int | None = Field(default=5, ge=1)
     on_change: bool = True
-    max_per_episode: int | None = Field(None, ge=1)
+    max_per_episode: int | None = Field(default=None, ge=1)
 
     @model_validator(mode="after")
     def _some_rule(self) -> SuccessSampler:
@@ -125,9 +125,7 @@ def _unusable(step: StepRecord) -> tuple[str, str] | None:
     return None
 
 
-def _success_experience(
-    episode: EpisodeResult, step: StepRecord, model: str | None
-) -> Experience:
+def _success_experience(episode: EpisodeResult, step: StepRecord, model: str | None) -> Experience:
     decision = step.decision
     assert decision.scenario is not None
     return Experience(
@@ -147,4 +145,3 @@ def _success_experience(
             model=model,
         ),
     )
-

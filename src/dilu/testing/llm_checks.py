@@ -10,7 +10,7 @@ import asyncio
 import inspect
 import math
 import threading
-from collections.abc import Awaitable, Callable, Coroutine
+from collections.abc import Callable, Coroutine
 from typing import Any, TypeVar
 
 from dilu.errors import LLMError
@@ -67,22 +67,21 @@ def check_llm_client(client: LLMClient, *, failing: LLMClient | None = None) -> 
         f"max_tokens={_SMALL_MAX_TOKENS}; GenerationSettings.max_tokens must be respected",
     )
 
-    def one_async() -> Completion:
+    async def async_checks() -> None:
         awaitable = client.acomplete(messages)
         _require(
             inspect.isawaitable(awaitable),
             f"{name}.acomplete must be a coroutine function; it returned "
             f"{type(awaitable).__name__}",
         )
-        return _run(_awaited(awaitable))
+        _check_completion(name, "acomplete(messages)", await awaitable)
+        both = await asyncio.gather(client.acomplete(messages), client.acomplete(messages))
+        for result in both:
+            _check_completion(name, "concurrent acomplete(messages)", result)
 
-    _check_completion(name, "acomplete(messages)", _call(name, "acomplete", one_async))
-
-    async def two_at_once() -> list[Completion]:
-        return list(await asyncio.gather(client.acomplete(messages), client.acomplete(messages)))
-
-    for result in _call(name, "acomplete", lambda: _run(two_at_once())):
-        _check_completion(name, "concurrent acomplete(messages)", result)
+    # One event loop for all async checks, so a client that pools connections per
+    # loop opens one pool.
+    _call(name, "acomplete", lambda: _run(async_checks()))
 
     if failing is not None:
         _check_failure(failing)
@@ -164,10 +163,6 @@ def _call(name: str, method: str, thunk: Callable[[], _T]) -> _T:
             f"{name}.{method} raised {type(exc).__name__} ({exc}); backends must raise a "
             "dilu.errors.LLMError subclass on failure"
         ) from exc
-
-
-async def _awaited(awaitable: Awaitable[_T]) -> _T:
-    return await awaitable
 
 
 def _run(coro: Coroutine[Any, Any, _T]) -> _T:

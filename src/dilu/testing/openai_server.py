@@ -139,6 +139,13 @@ class Behaviour:
         return cls(disconnect=True)
 
 
+class _Server(ThreadingHTTPServer):
+    # The stdlib's listen backlog of 5 drops connections when many clients connect at
+    # once, and each dropped SYN costs the client a one-second retransmit.
+    request_queue_size = 256
+    daemon_threads = True
+
+
 def _error(message: str, code: str) -> dict[str, Any]:
     return {"error": {"message": message, "type": code, "code": code}}
 
@@ -149,7 +156,8 @@ class FakeOpenAIServer:
     Each request runs in its own thread, so concurrent clients overlap; a fixed
     ``delay`` makes every answer take that long. Queued behaviours (`enqueue`) apply
     to the next chat-completions requests in arrival order, then the script resumes.
-    Token counts are whitespace-separated words; ``max_tokens`` truncates the answer
+    It serves ``POST /v1/chat/completions`` and ``GET /v1/models``; other paths get
+    404. Token counts are whitespace-separated words; ``max_tokens`` truncates the answer
     to that many words (``finish_reason`` ``"length"``) and ``stop`` cuts it at the
     first stop string.
 
@@ -207,8 +215,7 @@ class FakeOpenAIServer:
         """Bind and serve in a background thread; returns ``self``."""
         if self._httpd is not None:
             return self
-        httpd = ThreadingHTTPServer((self._host, self._port), _make_handler(self))
-        httpd.daemon_threads = True
+        httpd = _Server((self._host, self._port), _make_handler(self))
         self._httpd = httpd
         self._thread = threading.Thread(
             target=httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True
@@ -272,7 +279,7 @@ class FakeOpenAIServer:
     @property
     def chat_requests(self) -> list[RecordedRequest]:
         """The chat-completions requests received so far."""
-        return [r for r in self.requests if r.path.endswith("/chat/completions")]
+        return [r for r in self.requests if r.path.rstrip("/") == "/v1/chat/completions"]
 
     @property
     def peak_concurrency(self) -> int:
@@ -377,6 +384,9 @@ def _json(payload: Any) -> bytes:
 def _make_handler(server: FakeOpenAIServer) -> type[BaseHTTPRequestHandler]:
     class Handler(BaseHTTPRequestHandler):
         protocol_version = "HTTP/1.1"  # keep-alive, as real servers do
+        # Headers and body go out in separate writes; with Nagle's algorithm and the
+        # client's delayed ACK each answer would then wait about 40 ms.
+        disable_nagle_algorithm = True
 
         def setup(self) -> None:
             super().setup()
@@ -398,7 +408,7 @@ def _make_handler(server: FakeOpenAIServer) -> type[BaseHTTPRequestHandler]:
             request = self._read()
             if not server._authorized(request):
                 self._send(401, {}, _json(_error("Incorrect API key provided", "invalid_api_key")))
-            elif request.path.rstrip("/").endswith("/models"):
+            elif request.path.rstrip("/") == "/v1/models":
                 models = {
                     "object": "list",
                     "data": [{"id": server.model, "object": "model", "owned_by": "dilu-testing"}],
@@ -410,7 +420,7 @@ def _make_handler(server: FakeOpenAIServer) -> type[BaseHTTPRequestHandler]:
 
         def do_POST(self) -> None:  # noqa: N802 - http.server's naming
             request = self._read()
-            if not request.path.rstrip("/").endswith("/chat/completions"):
+            if request.path.rstrip("/") != "/v1/chat/completions":
                 self._send(404, {}, _json(_error(f"no route {request.path}", "not_found")))
                 request.answered_at = time.monotonic()
                 return

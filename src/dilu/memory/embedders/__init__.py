@@ -4,7 +4,12 @@ from __future__ import annotations
 
 from dilu.memory.embedders.cache import VectorCache
 from dilu.memory.embedders.hashing import HashingEmbedder
-from dilu.memory.embedders.registry import EMBEDDER_NAMES, embedder_from_id, make_embedder
+from dilu.memory.embedders.registry import (
+    EMBEDDER_NAMES,
+    default_embedder,
+    embedder_from_id,
+    make_embedder,
+)
 from dilu.memory.embedders.scene import SceneEmbedder
 from dilu.memory.embedders.text import DEFAULT_TEXT_MODEL, SentenceTransformerEmbedder
 
@@ -15,6 +20,7 @@ __all__ = [
     "SceneEmbedder",
     "SentenceTransformerEmbedder",
     "VectorCache",
+    "default_embedder",
     "embedder_from_id",
     "make_embedder",
 ]

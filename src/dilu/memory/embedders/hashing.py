@@ -59,7 +59,7 @@ class HashingEmbedder(Embedder):
         """The normalised vector of one text."""
         tokens = _TOKEN.findall(text.lower())
         features = Counter(tokens)
-        features.update(f"{a} {b}" for a, b in zip(tokens, tokens[1:]))
+        features.update(f"{a} {b}" for a, b in zip(tokens, tokens[1:], strict=False))
         if not features:
             features["<empty>"] = 1
         out = np.zeros((1, self.dim), dtype=np.float32)
@@ -69,7 +69,8 @@ class HashingEmbedder(Embedder):
         if not out.any():
             # Every feature cancelled out; fall back to a fixed direction.
             out[0, self._bucket("<empty>")[0]] = 1.0
-        return unit_rows(out)[0]
+        row: np.ndarray = unit_rows(out)[0]
+        return row
 
     def embed(self, keys: Sequence[str], scenes: Sequence[Scene | None]) -> np.ndarray:
         """Embed key texts; ``scenes`` are ignored but must be parallel to ``keys``.

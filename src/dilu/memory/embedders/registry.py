@@ -8,7 +8,7 @@ from dilu.memory.embedders.hashing import HASHING_ID_PREFIX, HashingEmbedder
 from dilu.memory.embedders.scene import SCENE_ID_PREFIX, SceneEmbedder
 from dilu.memory.embedders.text import TEXT_ID_PREFIX, SentenceTransformerEmbedder
 
-__all__ = ["EMBEDDER_NAMES", "embedder_from_id", "make_embedder"]
+__all__ = ["EMBEDDER_NAMES", "default_embedder", "embedder_from_id", "make_embedder"]
 
 EMBEDDER_NAMES = ("scene", "text", "hashing")
 """Short names `make_embedder` accepts besides full embedder ids."""
@@ -83,3 +83,13 @@ def make_embedder(spec: str) -> Embedder:
             f"unknown embedder {spec!r}: use one of {list(EMBEDDER_NAMES)}, 'text:MODEL', "
             "or a full embedder id such as 'scene-features-v1'"
         ) from None
+
+
+def default_embedder() -> Embedder:
+    """The embedder a store uses when none is given: `SceneEmbedder`.
+
+    It recalls better than the MiniLM text embedder on held-out highway scenes (see
+    docs/memory.md), needs no model or torch, and embeds in microseconds. Pass
+    ``SentenceTransformerEmbedder()`` for the paper's text-key memory.
+    """
+    return SceneEmbedder()

@@ -84,7 +84,12 @@ class SceneEmbedder(Embedder):
         self.gap_scale = float(gap_scale)
         self.speed_scale = float(speed_scale)
         self.ttc_scale = float(ttc_scale)
-        defaults = {"perception_distance": 100.0, "gap_scale": 25.0, "speed_scale": 5.0, "ttc_scale": 4.0}
+        defaults = {
+            "perception_distance": 100.0,
+            "gap_scale": 25.0,
+            "speed_scale": 5.0,
+            "ttc_scale": 4.0,
+        }
         changed = [f"{k}={float(v):g}" for k, v in options.items() if float(v) != defaults[k]]
         self.embedder_id = SCENE_ID_PREFIX + "".join(f":{c}" for c in changed)
         self.dim = _EGO_FEATURES + _SLOT_FEATURES * len(SLOTS)

@@ -221,7 +221,7 @@ class SentenceTransformerEmbedder(Embedder):
                 out[i] = cached
         if missing:
             texts = list(missing)
-            for text, vector in zip(texts, self._encode(texts)):
+            for text, vector in zip(texts, self._encode(texts), strict=True):
                 self._cache.put(text, vector)
                 out[missing[text]] = vector
         return out

@@ -1,0 +1,322 @@
+"""``dilu learn``: run learning episodes that grow a memory store, resumably, into an output folder."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from dilu.cli.common import (
+    add_llm_arguments,
+    add_setting_arguments,
+    build_llm,
+    build_setting,
+    llm_description,
+    write_json,
+)
+from dilu.config import PROTOCOL_SEEDS
+from dilu.errors import ConfigError
+
+if TYPE_CHECKING:
+    from dilu.llm.base import LLMClient
+    from dilu.memory.faiss_store import FaissMemoryStore
+    from dilu.reflect.base import Reflector
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``dilu learn``."""
+    p = sub.add_parser(
+        "learn",
+        help="run learning episodes that add success and correction memories",
+        description="Drive one episode per seed; keep key frames of clean episodes as success "
+        "memories and reflect on crashes to write corrections. Rerunning with the same --out "
+        "resumes: seeds already logged are skipped.",
+    )
+    add_setting_arguments(p)
+    seeds = p.add_mutually_exclusive_group(required=True)
+    seeds.add_argument("--seeds", type=int, nargs="+", help="environment seeds, one episode each")
+    seeds.add_argument(
+        "--seed-range",
+        type=int,
+        nargs=2,
+        metavar=("A", "B"),
+        help="seeds A, A+1, ..., B-1",
+    )
+    p.add_argument(
+        "--allow-eval-seeds",
+        action="store_true",
+        help="allow learning on the protocol's evaluation seeds (which spoils them as a test)",
+    )
+    p.add_argument(
+        "--memory",
+        required=True,
+        help="the store to grow (a folder); created from the five seed experiences if missing",
+    )
+    p.add_argument(
+        "--embedder",
+        default="scene",
+        help="embedder of a newly created --memory: scene (default), text or hashing",
+    )
+    p.add_argument("--few-shot", type=int, default=3, help="experiences recalled per decision")
+    p.add_argument(
+        "--mode",
+        choices=["live", "staged"],
+        default="live",
+        help="live: new memories go into --memory and are recalled from the next episode on; "
+        "staged: they go into --staged-out for review and --memory is left unchanged",
+    )
+    p.add_argument("--staged-out", default=None, help="the staged store's folder (staged mode)")
+    p.add_argument(
+        "--reflector",
+        choices=["teacher", "llm", "none"],
+        default="llm",
+        help="who writes corrections after a crash: the LLM (the paper's reflection), the "
+        "rule-based teacher, or nobody",
+    )
+    p.add_argument(
+        "--lookback",
+        type=int,
+        default=3,
+        help="decisions before a crash the blame rule looks at (llm reflector)",
+    )
+    p.add_argument(
+        "--teacher-check",
+        action="store_true",
+        help="refuse LLM corrections that the teacher finds unsafe",
+    )
+    p.add_argument(
+        "--success-every",
+        type=int,
+        default=5,
+        help="keep every N-th frame of a clean episode as a success memory (0: none periodic)",
+    )
+    p.add_argument(
+        "--no-success-on-change",
+        action="store_true",
+        help="do not also keep the frames where the decision changed",
+    )
+    p.add_argument("--no-success", action="store_true", help="keep no success memories")
+    p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
+    p.add_argument(
+        "--out",
+        required=True,
+        help="output folder: learning log (learning.jsonl), config, summary and plot; "
+        "rerun with the same folder to resume",
+    )
+    p.add_argument("--quiet", action="store_true", help="print only each episode's result")
+    add_llm_arguments(p)
+    p.set_defaults(func=run)
+
+
+def seeds_of(args: argparse.Namespace) -> list[int]:
+    """The seeds ``--seeds`` or ``--seed-range`` name, checked against the evaluation seeds.
+
+    Raises:
+        ConfigError: the range is empty, or it includes protocol seeds without
+            ``--allow-eval-seeds``.
+    """
+    if args.seed_range is not None:
+        a, b = args.seed_range
+        if b <= a:
+            raise ConfigError(f"--seed-range {a} {b} is empty: B must be greater than A")
+        seeds = list(range(a, b))
+    else:
+        seeds = list(args.seeds)
+    overlap = sorted(set(seeds) & set(PROTOCOL_SEEDS))
+    if overlap and not args.allow_eval_seeds:
+        raise ConfigError(
+            f"seeds {overlap} are evaluation seeds (dilu.config.PROTOCOL_SEEDS); learning on "
+            "them spoils the evaluation. Pick other seeds or pass --allow-eval-seeds"
+        )
+    return seeds
+
+
+def open_or_create_store(path: Path, embedder: str) -> FaissMemoryStore:
+    """Open the store in ``path``, or create it there from the seed experiences."""
+    from dilu.memory import load_seed_experiences
+    from dilu.memory.embedders.registry import make_embedder
+    from dilu.memory.faiss_store import MANIFEST_NAME, FaissMemoryStore
+
+    if (path / MANIFEST_NAME).exists():
+        return FaissMemoryStore.open(path)
+    if path.exists() and any(path.iterdir()):
+        raise ConfigError(
+            f"{path} exists but holds no memory store; pass an empty or new folder to --memory"
+        )
+    store = FaissMemoryStore(make_embedder(embedder), path)
+    store.add(load_seed_experiences())
+    store.save()
+    print(f"created {path} with {len(store)} seed experiences")
+    return store
+
+
+def open_staged_store(path: Path, like: FaissMemoryStore) -> FaissMemoryStore:
+    """Open the staged store in ``path``, or create an empty one with ``like``'s embedder."""
+    from dilu.memory.faiss_store import MANIFEST_NAME, FaissMemoryStore
+
+    if (path / MANIFEST_NAME).exists():
+        return FaissMemoryStore.open(path, like.embedder)
+    store = FaissMemoryStore(like.embedder, path)
+    store.save()
+    return store
+
+
+def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | None:
+    """The reflector ``--reflector`` names."""
+    if args.reflector == "none":
+        return None
+    from dilu.reflect.teacher import TeacherDriver, TeacherReflector
+
+    if args.reflector == "teacher":
+        return TeacherReflector()
+    from dilu.reflect.llm import LLMReflector
+
+    return LLMReflector(
+        llm,
+        lookback=args.lookback,
+        teacher_check=TeacherDriver() if args.teacher_check else None,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``dilu learn``."""
+    from dilu.agent import DriverAgent
+    from dilu.envs.highway import HighwayEnvironment
+    from dilu.learning import LearningEpisode, learn, plot_learning
+    from dilu.reflect.success import SuccessSampler
+
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    if args.success_every < 0:
+        raise ConfigError(f"--success-every must be 0 or more, got {args.success_every}")
+    if args.mode == "staged" and not args.staged_out:
+        raise ConfigError("--mode staged needs --staged-out DIR, the folder to stage memories in")
+    if args.mode == "live" and args.staged_out:
+        raise ConfigError("--staged-out is only used with --mode staged")
+    seeds = seeds_of(args)
+    setting = build_setting(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    sampler = None
+    if not args.no_success:
+        sampler = SuccessSampler(
+            every=args.success_every or None, on_change=not args.no_success_on_change
+        )
+
+    memory = open_or_create_store(Path(args.memory), args.embedder)
+    staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
+    llm = build_llm(args)
+    agent = DriverAgent(
+        llm, memory, reflector=build_reflector(args, llm), few_shot=args.few_shot
+    )
+    config: dict[str, Any] = {
+        "command": "learn",
+        "setting": setting.model_dump(mode="json"),
+        "seeds": seeds,
+        "max_steps": args.max_steps,
+        "mode": args.mode,
+        "memory": str(Path(args.memory).resolve()),
+        "staged_out": str(Path(args.staged_out).resolve()) if args.staged_out else None,
+        "memory_size_at_start": len(memory),
+        "few_shot": args.few_shot,
+        "reflector": args.reflector,
+        "lookback": args.lookback,
+        "teacher_check": args.teacher_check,
+        "success": sampler.model_dump() if sampler is not None else None,
+        "agent": agent.name,
+        "llm": llm_description(args),
+    }
+    _check_same_stores(out, config)
+    write_json(out / "config.json", config)
+
+    limit = args.max_steps or setting.decisions
+
+    def on_episode(entry: LearningEpisode) -> None:
+        kinds = ", ".join(f"{a.kind.value}@{a.frame}" for a in entry.added) or "nothing"
+        print(
+            f"seed {entry.seed}: {entry.outcome.value}, success steps "
+            f"{entry.success_steps}/{limit}; added {kinds}; rejected {len(entry.rejected)}; "
+            f"memory {entry.memory_size}",
+            flush=True,
+        )
+
+    def on_step(record: Any) -> None:
+        if not args.quiet:
+            d = record.decision
+            print(
+                f"  step {record.step + 1:>2}/{limit} {d.action.name:<10} ({d.status.value}) "
+                f"{d.latency_s:5.2f} s{'  CRASH' if record.crashed else ''}",
+                flush=True,
+            )
+
+    env = HighwayEnvironment(setting)
+    try:
+        report = learn(
+            agent,
+            env,
+            seeds,
+            reflect=args.reflector != "none",
+            keep_success=sampler is not None,
+            success=sampler,
+            mode=args.mode,
+            staged=staged,
+            out_dir=out,
+            max_steps=args.max_steps,
+            on_episode=on_episode,
+            on_step=on_step,
+        )
+    finally:
+        env.close()
+        llm.close()
+        memory.close()
+        if staged is not None:
+            staged.close()
+    if report.resumed:
+        print(f"resumed: {len(report.resumed)} seeds were already logged in {out}")
+    steps = [e.success_steps for e in report.episodes]
+    summary = {
+        "episodes": len(report.episodes),
+        "completed": sum(e.outcome.value == "completed" for e in report.episodes),
+        "success_steps": steps,
+        "added_by_kind": report.added_by_kind(),
+        "rejected_by_reason": report.rejected_by_reason(),
+        "memory_size": report.episodes[-1].memory_size if report.episodes else len(memory),
+    }
+    write_json(out / "summary.json", summary)
+    if report.episodes:
+        try:
+            plot = plot_learning(report.episodes, out / "learning.png")
+            print(f"plot: {plot}")
+        except ImportError as exc:
+            print(f"no plot: {exc}", file=sys.stderr)
+    print(
+        f"{summary['episodes']} episodes, {summary['completed']} completed; added "
+        f"{summary['added_by_kind'] or 'nothing'}; memory {summary['memory_size']}; "
+        f"log {out / 'learning.jsonl'}"
+    )
+    return 1 if any(e.outcome.value == "error" for e in report.episodes) else 0
+
+
+def _check_same_stores(out: Path, config: dict[str, Any]) -> None:
+    """Refuse to resume a run folder with other stores than it began with."""
+    import json
+
+    previous_path = out / "config.json"
+    if not previous_path.exists():
+        return
+    previous = json.loads(previous_path.read_text(encoding="utf-8"))
+    for name in ("memory", "staged_out"):
+        if previous.get(name) != config[name]:
+            raise ConfigError(
+                f"{out} is a learning run with {name.replace('_', '-')} {previous.get(name)}; "
+                f"this one has {config[name]}. Resume with the same stores or use another --out"
+            )
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from dilu.cli import main
+
+    sys.exit(main(["learn", *sys.argv[1:]]))

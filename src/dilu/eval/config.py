@@ -1,0 +1,580 @@
+"""The experiment config schema: which agents, memories, shots, settings and seeds to evaluate.
+
+An `AgentSpec` is a picklable recipe for a driver; worker processes and Ray tasks
+call `AgentSpec.build` to make a fresh agent for every episode. `ExperimentConfig`
+is what ``dilu eval CONFIG`` reads from a TOML or JSON file (docs/evaluation.md).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from collections.abc import Iterable, Mapping, Sequence
+from itertools import product
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS, SETTINGS, HighwaySetting, resolve_setting
+from dilu.errors import ConfigError
+from dilu.eval.memory import SEED_MEMORY, memory_subset
+from dilu.eval.report import AgentInfo, Detail, fingerprint
+from dilu.types import ExperienceKind
+
+if TYPE_CHECKING:
+    from dilu.llm.base import LLMClient
+    from dilu.memory.base import MemoryStore
+    from dilu.policy import Policy
+
+__all__ = [
+    "AgentKind",
+    "AgentSpec",
+    "BaselineKind",
+    "DEFAULT_RL_MODEL",
+    "EmbeddedLLMSpec",
+    "ExperimentConfig",
+    "LLMSpec",
+    "OpenAILLMSpec",
+    "RunnerKind",
+    "RunnerSpec",
+    "ScriptedLLMSpec",
+    "VideoSpec",
+    "baseline_specs",
+    "load_config",
+    "parse_config",
+]
+
+AgentKind = Literal["idle", "teacher", "rl", "dilu"]
+BaselineKind = Literal["idle", "teacher", "rl"]
+RunnerKind = Literal["sequential", "thread", "process", "ray"]
+EnvId = Literal["highway-v0", "highway-fast-v0"]
+
+DEFAULT_RL_MODEL = ".models/rl/dqn-lane-4-density-2.zip"
+"""Where ``scripts/train_rl.py`` saves the RL baseline, and where configs look for it."""
+
+_BASELINE_NAMES: dict[str, str] = {"idle": "always-idle", "teacher": "teacher", "rl": "rl-dqn"}
+
+
+class _Spec(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class EmbeddedLLMSpec(_Spec):
+    """The in-process llama.cpp model (`LlamaCppClient`), offline.
+
+    Attributes:
+        model_path: a GGUF file; ``None`` is the packaged default model.
+        temperature: sampling temperature.
+        max_tokens: most tokens per answer; ``None`` is the client's default.
+    """
+
+    kind: Literal["embedded"] = "embedded"
+    model_path: str | None = None
+    temperature: float = Field(0.0, ge=0)
+    max_tokens: int | None = Field(None, ge=1)
+
+    def build(self) -> LLMClient:
+        """Load the model."""
+        from dilu.llm.llama_cpp import LlamaCppClient
+
+        kwargs: dict[str, Any] = {"temperature": self.temperature}
+        if self.max_tokens is not None:
+            kwargs["max_tokens"] = self.max_tokens
+        return LlamaCppClient(self.model_path, **kwargs)
+
+    def label(self) -> str:
+        """The model as reports name it."""
+        return Path(self.model_path).stem if self.model_path else "embedded"
+
+
+class OpenAILLMSpec(_Spec):
+    """Any OpenAI-compatible server (`OpenAICompatibleClient`).
+
+    The API key is read from the environment variable ``api_key_env`` when the agent
+    is built; it is never part of the config or of any output.
+
+    Attributes:
+        base_url: the API root, e.g. ``http://127.0.0.1:8000/v1``.
+        model: the model name on the server.
+        api_key_env: the environment variable holding the key, if one is needed.
+        temperature: sampling temperature.
+        max_tokens: most tokens per answer; ``None`` is the client's default.
+        timeout: seconds per request.
+    """
+
+    kind: Literal["openai"] = "openai"
+    base_url: str
+    model: str
+    api_key_env: str | None = "OPENAI_API_KEY"
+    temperature: float = Field(0.0, ge=0)
+    max_tokens: int | None = Field(None, ge=1)
+    timeout: float = Field(60.0, gt=0)
+
+    def build(self) -> LLMClient:
+        """Make the HTTP client."""
+        from dilu.llm.openai_compat import OpenAICompatibleClient
+
+        kwargs: dict[str, Any] = {
+            "api_key_env": self.api_key_env,
+            "temperature": self.temperature,
+            "timeout": self.timeout,
+        }
+        if self.max_tokens is not None:
+            kwargs["max_tokens"] = self.max_tokens
+        return OpenAICompatibleClient(self.base_url, self.model, **kwargs)
+
+    def label(self) -> str:
+        """The model as reports name it."""
+        return self.model
+
+
+class ScriptedLLMSpec(_Spec):
+    """A scripted model (`dilu.testing.ScriptedLLM`) for CI and tests, never a real result.
+
+    An `ExperimentConfig` accepts it only with ``allow_scripted = true``.
+
+    Attributes:
+        replies: the answers, in turn.
+        cycle: repeat the replies forever.
+        model: the model name it reports.
+    """
+
+    kind: Literal["scripted"] = "scripted"
+    replies: list[str] = Field(min_length=1)
+    cycle: bool = True
+    model: str = "scripted"
+
+    def build(self) -> LLMClient:
+        """Make the scripted client."""
+        from dilu.testing.scripted_llm import ScriptedLLM
+
+        return ScriptedLLM(list(self.replies), cycle=self.cycle, model=self.model)
+
+    def label(self) -> str:
+        """The model as reports name it."""
+        return self.model
+
+
+LLMSpec = Annotated[
+    EmbeddedLLMSpec | OpenAILLMSpec | ScriptedLLMSpec, Field(discriminator="kind")
+]
+"""Which LLM a DiLu agent uses, chosen by ``kind``: ``embedded``, ``openai`` or ``scripted``."""
+
+
+class AgentSpec(_Spec):
+    """A picklable recipe for one driver; `build` (or calling it) makes a fresh one.
+
+    Memory subsets take the store's experiences in insertion order (optionally only
+    those of ``memory_kinds``) and keep the first ``memory_size``; the same store and
+    size always give the same subset.
+
+    Attributes:
+        name: the name results carry; unique within an evaluation.
+        kind: ``idle`` (always IDLE), ``teacher`` (the rule-based expert), ``rl``
+            (a stable-baselines3 policy) or ``dilu`` (the LLM agent).
+        llm: the DiLu agent's model (default: embedded).
+        memory: the DiLu agent's experience store: a directory, ``"seed"`` for the
+            shipped seed experiences, or ``None`` for zero-shot.
+        memory_size: how many experiences of ``memory`` to use; ``None`` is all of
+            them, 0 is zero-shot.
+        memory_kinds: use only experiences of these kinds (seed, success, correction).
+        shots: experiences recalled into each prompt.
+        intention: the driving intention stated in every question.
+        risk_facts: add gaps, closing speeds and time to collision to the description.
+        model_path: the RL agent's saved model (``.zip``).
+    """
+
+    name: str = Field(min_length=1)
+    kind: AgentKind
+    llm: LLMSpec | None = None
+    memory: str | None = None
+    memory_size: int | None = Field(None, ge=0)
+    memory_kinds: tuple[ExperienceKind, ...] | None = None
+    shots: int = Field(3, ge=0)
+    intention: str = DEFAULT_INTENTION
+    risk_facts: bool = False
+    model_path: str | None = None
+
+    @model_validator(mode="after")
+    def _consistent(self) -> AgentSpec:
+        if self.kind == "dilu":
+            if self.model_path is not None:
+                raise ValueError(f"agent {self.name!r}: model_path is for rl agents only")
+            if self.memory is None and self.memory_size:
+                raise ValueError(
+                    f"agent {self.name!r}: memory_size {self.memory_size} needs a memory "
+                    "(a store directory or 'seed')"
+                )
+            return self
+        extra = [
+            f
+            for f in ("llm", "memory", "memory_size", "memory_kinds")
+            if getattr(self, f) is not None
+        ]
+        if extra:
+            raise ValueError(
+                f"agent {self.name!r} of kind {self.kind!r} takes no {', '.join(extra)}; "
+                "those are for kind 'dilu'"
+            )
+        if self.kind == "rl" and not self.model_path:
+            raise ValueError(
+                f"agent {self.name!r}: an rl agent needs model_path, the .zip that "
+                "scripts/train_rl.py saved"
+            )
+        if self.kind != "rl" and self.model_path is not None:
+            raise ValueError(f"agent {self.name!r}: model_path is for rl agents only")
+        return self
+
+    @property
+    def zero_shot(self) -> bool:
+        """Whether the agent drives without recalled experiences."""
+        return self.memory is None or self.memory_size == 0 or self.shots == 0
+
+    def llm_spec(self) -> EmbeddedLLMSpec | OpenAILLMSpec | ScriptedLLMSpec:
+        """The DiLu agent's model spec (embedded when none is given)."""
+        return self.llm if self.llm is not None else EmbeddedLLMSpec()
+
+    def info(self) -> AgentInfo:
+        """What reports and plots know about this agent."""
+        model: str | None = None
+        memory_size: int | None = None
+        shots: int | None = None
+        if self.kind == "dilu":
+            model = self.llm_spec().label()
+            memory_size = 0 if self.zero_shot else self.memory_size
+            shots = 0 if self.zero_shot else self.shots
+        elif self.kind == "rl":
+            model = Path(self.model_path or "").name
+        return AgentInfo(
+            name=self.name,
+            kind=self.kind,
+            model=model,
+            memory_size=memory_size,
+            shots=shots,
+            fingerprint=fingerprint(self.model_dump(mode="json")),
+        )
+
+    def check(self) -> None:
+        """Fail now, with a clear message, on what would make every `build` fail.
+
+        Raises:
+            ConfigError: a memory directory or model file does not exist.
+        """
+        if self.kind == "rl" and self.model_path and not Path(self.model_path).is_file():
+            raise ConfigError(
+                f"agent {self.name!r}: RL model file {self.model_path} does not exist; "
+                "train one with: python scripts/train_rl.py"
+            )
+        if self.kind == "dilu" and not self.zero_shot and self.memory != SEED_MEMORY:
+            if not Path(str(self.memory)).is_dir():
+                raise ConfigError(
+                    f"agent {self.name!r}: memory directory {self.memory} does not exist; "
+                    "create one with 'dilu learn' or 'dilu memory init', or use memory = 'seed'"
+                )
+
+    def build(self) -> Policy:
+        """Make a fresh driver.
+
+        Raises:
+            ConfigError: the memory is too small for ``memory_size`` or a file is missing.
+            MissingDependencyError: the backend's optional extra is not installed.
+        """
+        if self.kind == "idle":
+            from dilu.eval.baselines import idle_agent
+
+            return idle_agent()
+        if self.kind == "teacher":
+            from dilu.eval.baselines import teacher_agent
+
+            return teacher_agent()
+        if self.kind == "rl":
+            from dilu.eval.baselines import rl_agent
+
+            return rl_agent(Path(str(self.model_path)))
+        return self._build_dilu()
+
+    def __call__(self) -> Policy:
+        """Same as `build`, so a spec is an agent factory."""
+        return self.build()
+
+    def _build_dilu(self) -> Policy:
+        from dilu.agent import DriverAgent
+        from dilu.describe.highway import HighwayDescriptor
+
+        memory = None if self.zero_shot else self._memory()
+        llm = self.llm_spec().build()
+        return DriverAgent(
+            llm,
+            memory,
+            descriptor=HighwayDescriptor(risk_facts=self.risk_facts),
+            few_shot=0 if memory is None else self.shots,
+            intention=self.intention,
+            name=self.name,
+        )
+
+    def _memory(self) -> MemoryStore:
+        return memory_subset(str(self.memory), self.memory_size, self.memory_kinds, agent=self.name)
+
+
+class RunnerSpec(_Spec):
+    """Where episodes run.
+
+    Attributes:
+        kind: ``sequential``, ``thread`` (concurrent episodes in one process: LLM
+            calls overlap), ``process`` (a local process pool) or ``ray``.
+        workers: concurrent episodes.
+    """
+
+    kind: RunnerKind = "process"
+    workers: int = Field(2, ge=1)
+
+
+class VideoSpec(_Spec):
+    """Which episodes get a video; a field left out matches everything.
+
+    Attributes:
+        agents: agent names.
+        settings: setting names.
+        seeds: seeds.
+    """
+
+    agents: list[str] | None = None
+    settings: list[str] | None = None
+    seeds: list[int] | None = None
+
+    def wants(self, agent: str, setting: str, seed: int) -> bool:
+        """Whether the episode (agent, setting, seed) gets a video."""
+        return (
+            (self.agents is None or agent in self.agents)
+            and (self.settings is None or setting in self.settings)
+            and (self.seeds is None or seed in self.seeds)
+        )
+
+
+class ExperimentConfig(_Spec):
+    """An evaluation experiment, as ``dilu eval`` reads it from TOML or JSON.
+
+    In ``agents``, a ``memory_size`` or ``shots`` given as a list expands into one
+    agent per combination, named ``<name>-mem<size>-<shots>shot`` (a size of 0 gives
+    a single zero-shot agent, ``<name>-mem0``). Relative paths are relative to the
+    current directory.
+
+    Attributes:
+        name: the experiment's name.
+        description: what it measures.
+        settings: setting names (any ``lane-L-density-D``) or full setting tables.
+        seeds: one episode per seed per setting per agent; ``"protocol"`` is the 17
+            protocol seeds (the default).
+        env_id: run every setting on this highway-env id instead of its own.
+        max_steps: stop episodes after this many decisions (then none completes
+            unless the setting's duration is at most this).
+        agents: the agents under test.
+        baselines: the baselines added before them (default: all three).
+        rl_model: the RL baseline's model file; without it the RL baseline is
+            left out and the report says so.
+        allow_scripted: accept scripted models (CI and tests only).
+        detail: how much of each episode the records keep.
+        runner: where the episodes run.
+        videos: which episodes get a video, if any.
+        plots: whether to draw the plots.
+    """
+
+    name: str = Field(min_length=1)
+    description: str = ""
+    settings: list[str | HighwaySetting] = Field(default_factory=lambda: list(SETTINGS))
+    seeds: list[int] = Field(default_factory=lambda: list(PROTOCOL_SEEDS))
+    env_id: EnvId | None = None
+    max_steps: int | None = Field(None, ge=1)
+    agents: list[AgentSpec] = Field(default_factory=list)
+    baselines: list[BaselineKind] = Field(default_factory=lambda: ["idle", "teacher", "rl"])
+    rl_model: str = DEFAULT_RL_MODEL
+    allow_scripted: bool = False
+    detail: Detail = "compact"
+    runner: RunnerSpec = Field(default_factory=RunnerSpec)
+    videos: VideoSpec | None = None
+    plots: bool = True
+
+    @model_validator(mode="before")
+    @classmethod
+    def _expand(cls, data: Any) -> Any:
+        if not isinstance(data, Mapping):
+            return data
+        data = dict(data)
+        if data.get("seeds") == "protocol":
+            data["seeds"] = list(PROTOCOL_SEEDS)
+        agents = data.get("agents")
+        if isinstance(agents, list):
+            data["agents"] = [a for raw in agents for a in _expand_agent(raw)]
+        return data
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds(cls, seeds: list[int]) -> list[int]:
+        if not seeds:
+            raise ValueError("seeds is empty; give at least one seed or 'protocol'")
+        if len(set(seeds)) != len(seeds):
+            raise ValueError("seeds repeat; every seed is one episode, list each once")
+        if any(s < 0 for s in seeds):
+            raise ValueError("seeds must be non-negative integers")
+        return seeds
+
+    @field_validator("settings")
+    @classmethod
+    def _settings(cls, settings: list[str | HighwaySetting]) -> list[str | HighwaySetting]:
+        if not settings:
+            raise ValueError("settings is empty; name at least one, e.g. 'lane-4-density-2'")
+        for s in settings:
+            if isinstance(s, str):
+                resolve_setting(s)
+        return settings
+
+    @model_validator(mode="after")
+    def _check(self) -> ExperimentConfig:
+        names = [a.name for a in self.agents] + [
+            _BASELINE_NAMES[b] for b in dict.fromkeys(self.baselines)
+        ]
+        repeated = sorted({n for n in names if names.count(n) > 1})
+        if repeated:
+            raise ValueError(f"agent names repeat: {repeated}; every agent needs its own name")
+        scripted = [
+            a.name for a in self.agents if a.llm is not None and a.llm.kind == "scripted"
+        ]
+        if scripted and not self.allow_scripted:
+            raise ValueError(
+                f"agents {scripted} use a scripted model, which measures nothing; it is for "
+                "CI and tests: set allow_scripted = true to run it anyway"
+            )
+        setting_names = [s if isinstance(s, str) else s.name for s in self.settings]
+        if len(set(setting_names)) != len(setting_names):
+            raise ValueError("settings repeat; list each setting once")
+        if not self.agents and not self.baselines:
+            raise ValueError("no agents and no baselines: nothing to evaluate")
+        return self
+
+    def resolved_settings(self) -> list[HighwaySetting]:
+        """The settings, on ``env_id`` when it is set."""
+        out = [resolve_setting(s) for s in self.settings]
+        return [s.with_env(self.env_id) for s in out] if self.env_id else out
+
+    def agent_specs(self) -> tuple[list[AgentSpec], list[str]]:
+        """The baselines, then the agents; and notes on any baseline left out."""
+        baselines, notes = baseline_specs(self.baselines, self.rl_model)
+        return [*baselines, *self.agents], notes
+
+
+def baseline_specs(
+    kinds: Iterable[BaselineKind] = ("idle", "teacher", "rl"),
+    rl_model: str | os.PathLike[str] = DEFAULT_RL_MODEL,
+) -> tuple[list[AgentSpec], list[str]]:
+    """The baseline agents every report includes, and notes on those left out.
+
+    The RL baseline appears only when ``rl_model`` exists; otherwise a note says so.
+
+    Args:
+        kinds: which baselines.
+        rl_model: the RL baseline's saved model.
+    """
+    specs: list[AgentSpec] = []
+    notes: list[str] = []
+    for kind in dict.fromkeys(kinds):
+        name = _BASELINE_NAMES[kind]
+        if kind == "rl":
+            if not Path(rl_model).is_file():
+                notes.append(
+                    f"The RL baseline is left out: no trained model at {rl_model} "
+                    "(train one with: python scripts/train_rl.py)."
+                )
+                continue
+            specs.append(AgentSpec(name=name, kind="rl", model_path=str(rl_model)))
+        else:
+            specs.append(AgentSpec(name=name, kind=kind))
+    return specs, notes
+
+
+def _expand_agent(raw: Any) -> list[Any]:
+    if not isinstance(raw, Mapping):
+        return [raw]
+    sizes = raw.get("memory_size")
+    shots = raw.get("shots")
+    if not isinstance(sizes, list) and not isinstance(shots, list):
+        return [raw]
+    size_list = sizes if isinstance(sizes, list) else [sizes]
+    shot_list = shots if isinstance(shots, list) else [shots]
+    base = str(raw.get("name", "dilu"))
+    out: list[Any] = []
+    seen: set[str] = set()
+    for size, k in product(size_list, shot_list):
+        if size == 0:
+            name, k = f"{base}-mem0", 0
+        else:
+            name = f"{base}-mem{'all' if size is None else size}-{k}shot"
+        if name in seen:
+            continue
+        seen.add(name)
+        agent = {**raw, "name": name, "memory_size": size}
+        if k is None:
+            agent.pop("shots", None)
+        else:
+            agent["shots"] = k
+        out.append(agent)
+    return out
+
+
+def load_config(path: str | os.PathLike[str]) -> ExperimentConfig:
+    """Read an experiment config from a ``.toml`` or ``.json`` file.
+
+    Raises:
+        ConfigError: the file is missing, unreadable or does not describe a valid
+            experiment; the message points at the offending field.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"experiment config {p} does not exist; see configs/ for examples")
+    data = _read_mapping(p)
+    return parse_config(data, source=str(p))
+
+
+def parse_config(data: Mapping[str, Any], *, source: str = "config") -> ExperimentConfig:
+    """Validate experiment config data (as read from TOML or JSON).
+
+    Raises:
+        ConfigError: the data does not describe a valid experiment.
+    """
+    try:
+        return ExperimentConfig.model_validate(dict(data))
+    except ValidationError as exc:
+        raise ConfigError(f"{source} is not a valid experiment config:\n{_explain(exc)}") from exc
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from exc
+
+
+def _read_mapping(p: Path) -> dict[str, Any]:
+    suffix = p.suffix.lower()
+    try:
+        if suffix == ".toml":
+            if sys.version_info >= (3, 11):
+                import tomllib
+            else:  # pragma: no cover - Python 3.10
+                import tomli as tomllib
+            with open(p, "rb") as f:
+                return dict(tomllib.load(f))
+        if suffix == ".json":
+            loaded = json.loads(p.read_text(encoding="utf-8"))
+            if not isinstance(loaded, dict):
+                raise ConfigError(f"{p} must hold a JSON object at the top level")
+            return loaded
+    except (OSError, ValueError) as exc:
+        if isinstance(exc, ConfigError):
+            raise
+        raise ConfigError(f"could not read experiment config {p}: {exc}") from exc
+    raise ConfigError(f"experiment config {p} must be a .toml or .json file")
+
+
+def _explain(exc: ValidationError) -> str:
+    lines = []
+    for err in exc.errors():
+        where = ".".join(str(part) for part in err["loc"]) or "(top level)"
+        lines.append(f"  {where}: {err['msg']}")
+    return "\n".join(lines)

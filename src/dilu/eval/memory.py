@@ -1,0 +1,94 @@
+"""Memory subsets for evaluation: the first N experiences of a store, read-only.
+
+The paper's memory-size experiments use stores of 5, 20 and 40 items. A subset here
+is the first N experiences of a saved store in insertion order (optionally only of
+some kinds), copied with their stored vectors into an in-memory store, so the saved
+store is never modified and nothing is re-embedded.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from dilu.errors import ConfigError
+from dilu.types import ExperienceKind
+
+if TYPE_CHECKING:
+    from dilu.memory.faiss_store import FaissMemoryStore
+
+__all__ = ["SEED_MEMORY", "memory_subset"]
+
+SEED_MEMORY = "seed"
+"""The memory name that stands for the experiences shipped with dilu."""
+
+# Opened stores are cached per thread: loading one may load an embedding model, and an
+# embedder's caches are not shared across threads.
+_opened = threading.local()
+
+
+def _source(memory: str) -> FaissMemoryStore:
+    from dilu.memory.faiss_store import FaissMemoryStore
+
+    cache: dict[tuple[str, float], FaissMemoryStore] = _opened.__dict__.setdefault("stores", {})
+    if memory == SEED_MEMORY:
+        key = (SEED_MEMORY, 0.0)
+        if key not in cache:
+            from dilu.memory import load_seed_experiences
+
+            store = FaissMemoryStore()
+            store.add(load_seed_experiences())
+            cache[key] = store
+        return cache[key]
+    root = Path(memory).expanduser().resolve()
+    if not root.is_dir():
+        raise ConfigError(
+            f"memory directory {memory} does not exist; create one with 'dilu learn' or "
+            "'dilu memory init', or use memory = 'seed'"
+        )
+    manifest = root / "MANIFEST.json"
+    stamp = manifest.stat().st_mtime if manifest.exists() else 0.0
+    key = (str(root), stamp)
+    if key not in cache:
+        cache[key] = FaissMemoryStore.open(root)
+    return cache[key]
+
+
+def memory_subset(
+    memory: str,
+    size: int | None = None,
+    kinds: Sequence[ExperienceKind] | None = None,
+    *,
+    agent: str = "agent",
+) -> FaissMemoryStore:
+    """A fresh in-memory store holding the first ``size`` experiences of ``memory``.
+
+    Args:
+        memory: a saved store's directory, or ``"seed"`` for the shipped experiences.
+        size: how many experiences to keep; ``None`` keeps all.
+        kinds: keep only experiences of these kinds (before counting ``size``).
+        agent: the agent asking, named in error messages.
+
+    Raises:
+        ConfigError: the directory does not exist or holds fewer than ``size``
+            experiences of the requested kinds.
+    """
+    from dilu.memory.faiss_store import FaissMemoryStore
+
+    source = _source(memory)
+    wanted = set(kinds) if kinds is not None else None
+    chosen = [e for e in source if wanted is None or e.kind in wanted]
+    if size is not None:
+        if size > len(chosen):
+            of = f" of kinds {sorted(k.value for k in wanted)}" if wanted is not None else ""
+            raise ConfigError(
+                f"agent {agent!r}: memory {memory} holds {len(chosen)} experiences{of}, "
+                f"fewer than memory_size {size}; lower memory_size or use a larger memory"
+            )
+        chosen = chosen[:size]
+    subset = FaissMemoryStore(embedder=source.embedder, dedupe=False)
+    if chosen:
+        subset.add(chosen, vectors=source.vectors([e.id for e in chosen]))
+    return subset

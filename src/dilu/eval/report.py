@@ -1,0 +1,527 @@
+"""Per-episode evaluation records, the protocol's metrics over them, and the typed report.
+
+An `EpisodeRecord` is what one JSON line of an evaluation holds; `EvaluationReport`
+aggregates records per agent and setting into the metrics of docs/protocol.md and
+renders them as a markdown table or pandas DataFrames.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from collections.abc import Iterable, Sequence
+from datetime import datetime
+from typing import TYPE_CHECKING, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from dilu.errors import MissingDependencyError
+from dilu.types import Action, DecisionPath, DecodeStatus, EpisodeOutcome, EpisodeResult
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+__all__ = [
+    "VOLATILE_FIELDS",
+    "AgentInfo",
+    "Detail",
+    "EpisodeKey",
+    "EpisodeRecord",
+    "EvaluationReport",
+    "Quartiles",
+    "Summary",
+    "fingerprint",
+    "summarise",
+]
+
+Detail = Literal["full", "compact", "summary"]
+"""How much of each episode a record keeps.
+
+``full``: the whole `EpisodeResult`. ``compact`` (default): the episode without the
+prompt messages of each decision (they are rebuilt from the scenario text and the
+recalled ids, and are most of the size). ``summary``: no steps, only the per-decision
+series the metrics need.
+"""
+
+EpisodeKey = tuple[str, str, int]
+"""What identifies an episode within an evaluation: (agent, setting, seed)."""
+
+VOLATILE_FIELDS: tuple[str, ...] = (
+    "episode_id",
+    "started_at",
+    "wall_seconds",
+    "latency_s",
+    "episode.episode_id",
+    "episode.started_at",
+    "episode.wall_seconds",
+    "episode.steps[].env_seconds",
+    "episode.steps[].decision.latency_s",
+    "episode.steps[].decision.timings",
+)
+"""Record fields that differ between two runs of the same episode: ids, clocks, timings.
+
+Everything else in a record must be identical for the same agent spec, setting, seed
+and scripted (or otherwise deterministic) model, whichever runner ran it; see
+`EpisodeRecord.comparable`.
+"""
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class AgentInfo(_Model):
+    """What an evaluated agent is, as the report and the plots group it.
+
+    Attributes:
+        name: unique name within an evaluation.
+        kind: ``idle``, ``teacher``, ``rl``, ``dilu`` or ``custom``.
+        model: the LLM (or RL model file) behind it, if any.
+        memory_size: experiences in its memory (0 for zero-shot), if it has one.
+        shots: experiences recalled per decision, if it recalls.
+        fingerprint: a hash of the agent's full specification; two records with the
+            same name but different fingerprints come from different agents.
+    """
+
+    name: str
+    kind: str = "custom"
+    model: str | None = None
+    memory_size: int | None = None
+    shots: int | None = None
+    fingerprint: str | None = None
+
+
+class EpisodeRecord(_Model):
+    """One evaluated episode: what ran, how it ended and the series the metrics need.
+
+    Attributes:
+        agent: the agent that drove.
+        setting: the setting name.
+        env_id: the highway-env id it ran on (``highway-v0`` is the protocol).
+        seed: the environment seed.
+        max_steps: the caller's decision limit, if any.
+        task_fingerprint: a hash of everything that determines the episode (agent
+            spec, full setting, seed, limit, detail); resuming checks it.
+        episode_id: the episode's id.
+        outcome: how it ended.
+        success_steps: decisions completed before the first collision.
+        decisions: decisions made.
+        crashed: whether the ego crashed.
+        error: the error that stopped it, if one did.
+        actions: the executed actions.
+        speeds: the ego's speed (m/s) at each decision.
+        lanes: the ego's lane at each decision.
+        latency_s: each decision's wall-clock latency.
+        prompt_tokens: each decision's prompt tokens.
+        completion_tokens: each decision's completion tokens.
+        statuses: how each decision's action was decoded.
+        paths: which part of the agent made each decision.
+        vetoed: how many decisions a safety check replaced.
+        wall_seconds: the episode's wall-clock duration.
+        started_at: when it started (UTC).
+        video: the episode's video file, relative to the output directory, if one was made.
+        episode: the episode itself, at the requested `Detail`.
+    """
+
+    agent: AgentInfo
+    setting: str
+    env_id: str
+    seed: int
+    max_steps: int | None = None
+    task_fingerprint: str
+    episode_id: str
+    outcome: EpisodeOutcome
+    success_steps: int
+    decisions: int
+    crashed: bool
+    error: str | None = None
+    actions: list[Action] = Field(default_factory=list)
+    speeds: list[float] = Field(default_factory=list)
+    lanes: list[int] = Field(default_factory=list)
+    latency_s: list[float] = Field(default_factory=list)
+    prompt_tokens: list[int] = Field(default_factory=list)
+    completion_tokens: list[int] = Field(default_factory=list)
+    statuses: list[DecodeStatus] = Field(default_factory=list)
+    paths: list[DecisionPath] = Field(default_factory=list)
+    vetoed: int = 0
+    wall_seconds: float = 0.0
+    started_at: datetime
+    video: str | None = None
+    episode: EpisodeResult | None = None
+
+    @classmethod
+    def from_episode(
+        cls,
+        result: EpisodeResult,
+        *,
+        agent: AgentInfo,
+        env_id: str,
+        seed: int,
+        max_steps: int | None,
+        task_fingerprint: str,
+        detail: Detail = "compact",
+    ) -> EpisodeRecord:
+        """Summarise one episode into a record, keeping as much of it as ``detail`` says."""
+        steps = result.steps
+        kept: EpisodeResult | None
+        if detail == "summary":
+            kept = None
+        elif detail == "compact":
+            kept = result.model_copy(deep=True)
+            for step in kept.steps:
+                step.decision.prompt = []
+        else:
+            kept = result
+        return cls(
+            agent=agent,
+            setting=result.setting,
+            env_id=env_id,
+            seed=seed,
+            max_steps=max_steps,
+            task_fingerprint=task_fingerprint,
+            episode_id=result.episode_id,
+            outcome=result.outcome,
+            success_steps=result.success_steps,
+            decisions=len(steps),
+            crashed=result.crashed,
+            error=result.error,
+            actions=[s.decision.action for s in steps],
+            speeds=[s.scene.ego.speed for s in steps],
+            lanes=[s.scene.ego.lane for s in steps],
+            latency_s=[s.decision.latency_s for s in steps],
+            prompt_tokens=[s.decision.prompt_tokens for s in steps],
+            completion_tokens=[s.decision.completion_tokens for s in steps],
+            statuses=[s.decision.status for s in steps],
+            paths=[s.decision.path for s in steps],
+            vetoed=sum(1 for s in steps if s.decision.vetoed),
+            wall_seconds=result.wall_seconds,
+            started_at=result.started_at,
+            episode=kept,
+        )
+
+    @property
+    def key(self) -> EpisodeKey:
+        """(agent name, setting, seed): unique within an evaluation."""
+        return (self.agent.name, self.setting, self.seed)
+
+    @property
+    def succeeded(self) -> bool:
+        """Whether the episode ran its whole duration without a collision."""
+        return self.outcome is EpisodeOutcome.COMPLETED
+
+    @property
+    def lane_changes(self) -> int:
+        """Executed lane changes (LANE_LEFT or LANE_RIGHT decisions)."""
+        return sum(1 for a in self.actions if a in (Action.LANE_LEFT, Action.LANE_RIGHT))
+
+    @property
+    def mean_speed(self) -> float | None:
+        """The ego's mean speed over its decisions (m/s), or ``None`` with no decisions."""
+        return float(np.mean(self.speeds)) if self.speeds else None
+
+    def comparable(self) -> dict[str, Any]:
+        """The record as JSON data without the `VOLATILE_FIELDS`.
+
+        Two runs of the same episode with a deterministic model give equal results.
+        """
+        data = self.model_dump(mode="json")
+        for field in ("episode_id", "started_at", "wall_seconds", "latency_s"):
+            data.pop(field, None)
+        episode = data.get("episode")
+        if isinstance(episode, dict):
+            for field in ("episode_id", "started_at", "wall_seconds"):
+                episode.pop(field, None)
+            for step in episode.get("steps", []):
+                step.pop("env_seconds", None)
+                step["decision"].pop("latency_s", None)
+                step["decision"].pop("timings", None)
+        return data
+
+
+class Quartiles(_Model):
+    """The five-number summary of a sample (numpy's linear-interpolation percentiles)."""
+
+    min: float
+    q1: float
+    median: float
+    q3: float
+    max: float
+
+    @classmethod
+    def of(cls, values: Sequence[float]) -> Quartiles | None:
+        """The summary of ``values``, or ``None`` when there are none."""
+        if not values:
+            return None
+        q = np.percentile(np.asarray(values, dtype=float), [0, 25, 50, 75, 100])
+        return cls(min=q[0], q1=q[1], median=q[2], q3=q[3], max=q[4])
+
+    def __str__(self) -> str:
+        return " / ".join(f"{v:g}" for v in (self.min, self.q1, self.median, self.q3, self.max))
+
+
+class Summary(_Model):
+    """The protocol's metrics for one agent on one setting.
+
+    Rates are shares of all episodes, errored ones included (an error is never a
+    success). Latency percentiles and token means are over all decisions.
+
+    Attributes:
+        agent: the agent.
+        setting: the setting name.
+        env_id: the highway-env id (several if the records mix them, comma-joined).
+        episodes: episodes aggregated.
+        errors: episodes stopped by an exception.
+        success_steps: five-number summary of success steps.
+        success_rate: share of episodes completed without collision.
+        collision_rate: share of episodes that ended in a collision.
+        mean_speed: mean over episodes of the ego's mean speed (m/s).
+        lane_changes: mean lane changes per episode.
+        decisions: decisions over all episodes.
+        latency_p50: median decision latency (s).
+        latency_p95: 95th-percentile decision latency (s).
+        prompt_tokens: mean prompt tokens per decision.
+        completion_tokens: mean completion tokens per decision.
+        parsed: decisions whose action parsed from the first answer.
+        reasked: decisions that needed a re-ask.
+        fallback: decisions that fell back to the safe default.
+        vetoed: decisions a safety check replaced.
+        memory_path: decisions taken by the memory fast path without the LLM.
+    """
+
+    agent: AgentInfo
+    setting: str
+    env_id: str
+    episodes: int
+    errors: int
+    success_steps: Quartiles | None
+    success_rate: float
+    collision_rate: float
+    mean_speed: float | None
+    lane_changes: float
+    decisions: int
+    latency_p50: float | None
+    latency_p95: float | None
+    prompt_tokens: float | None
+    completion_tokens: float | None
+    parsed: int
+    reasked: int
+    fallback: int
+    vetoed: int
+    memory_path: int
+
+
+def summarise(records: Sequence[EpisodeRecord]) -> Summary:
+    """Aggregate the records of one agent on one setting.
+
+    Raises:
+        ValueError: ``records`` is empty or mixes agents or settings.
+    """
+    if not records:
+        raise ValueError("summarise() needs at least one record")
+    first = records[0]
+    if any(r.agent.name != first.agent.name or r.setting != first.setting for r in records):
+        raise ValueError("summarise() takes the records of one agent on one setting")
+    n = len(records)
+    latencies = [x for r in records for x in r.latency_s]
+    prompt = [x for r in records for x in r.prompt_tokens]
+    completion = [x for r in records for x in r.completion_tokens]
+    statuses = [s for r in records for s in r.statuses]
+    speeds = [s for s in (r.mean_speed for r in records) if s is not None]
+    return Summary(
+        agent=first.agent,
+        setting=first.setting,
+        env_id=",".join(sorted({r.env_id for r in records})),
+        episodes=n,
+        errors=sum(1 for r in records if r.outcome is EpisodeOutcome.ERROR),
+        success_steps=Quartiles.of([r.success_steps for r in records]),
+        success_rate=sum(1 for r in records if r.succeeded) / n,
+        collision_rate=sum(1 for r in records if r.crashed) / n,
+        mean_speed=float(np.mean(speeds)) if speeds else None,
+        lane_changes=float(np.mean([r.lane_changes for r in records])),
+        decisions=len(latencies),
+        latency_p50=float(np.percentile(latencies, 50)) if latencies else None,
+        latency_p95=float(np.percentile(latencies, 95)) if latencies else None,
+        prompt_tokens=float(np.mean(prompt)) if prompt else None,
+        completion_tokens=float(np.mean(completion)) if completion else None,
+        parsed=statuses.count(DecodeStatus.PARSED),
+        reasked=statuses.count(DecodeStatus.REASKED),
+        fallback=statuses.count(DecodeStatus.FALLBACK),
+        vetoed=sum(r.vetoed for r in records),
+        memory_path=sum(1 for r in records for p in r.paths if p is DecisionPath.MEMORY),
+    )
+
+
+def _fmt(value: float | None, spec: str) -> str:
+    return "–" if value is None or not math.isfinite(value) else format(value, spec)
+
+
+class EvaluationReport(_Model):
+    """The records of an evaluation and their per-agent, per-setting metrics.
+
+    Records are kept in task order (agents, then settings, then seeds, as requested),
+    whatever order the runner finished them in.
+
+    Attributes:
+        records: one per episode.
+        notes: plain statements about the run a reader must know, e.g. a baseline
+            that was left out and why.
+    """
+
+    records: list[EpisodeRecord] = Field(default_factory=list)
+    notes: list[str] = Field(default_factory=list)
+
+    @property
+    def agents(self) -> list[str]:
+        """Agent names, in order of first appearance."""
+        return list(dict.fromkeys(r.agent.name for r in self.records))
+
+    @property
+    def settings(self) -> list[str]:
+        """Setting names, in order of first appearance."""
+        return list(dict.fromkeys(r.setting for r in self.records))
+
+    def select(
+        self, agent: str | None = None, setting: str | None = None
+    ) -> list[EpisodeRecord]:
+        """The records of one agent and/or one setting, in order."""
+        return [
+            r
+            for r in self.records
+            if (agent is None or r.agent.name == agent) and (setting is None or r.setting == setting)
+        ]
+
+    def summaries(self) -> list[Summary]:
+        """The metrics of every (agent, setting) pair, agents first, in record order."""
+        out = []
+        for agent in self.agents:
+            for setting in self.settings:
+                records = self.select(agent, setting)
+                if records:
+                    out.append(summarise(records))
+        return out
+
+    def summary(self, agent: str, setting: str) -> Summary:
+        """The metrics of one agent on one setting.
+
+        Raises:
+            KeyError: the report has no such episodes.
+        """
+        records = self.select(agent, setting)
+        if not records:
+            raise KeyError(
+                f"no episodes of agent {agent!r} on {setting!r}; "
+                f"agents: {self.agents}, settings: {self.settings}"
+            )
+        return summarise(records)
+
+    def to_dataframe(self) -> pd.DataFrame:
+        """One row per episode: agent, setting, seed, outcome and per-episode metrics.
+
+        Raises:
+            MissingDependencyError: pandas is not installed.
+        """
+        pd = _pandas()
+        rows = [
+            {
+                "agent": r.agent.name,
+                "kind": r.agent.kind,
+                "memory_size": r.agent.memory_size,
+                "shots": r.agent.shots,
+                "setting": r.setting,
+                "env_id": r.env_id,
+                "seed": r.seed,
+                "outcome": r.outcome.value,
+                "success_steps": r.success_steps,
+                "succeeded": r.succeeded,
+                "crashed": r.crashed,
+                "decisions": r.decisions,
+                "mean_speed": r.mean_speed,
+                "lane_changes": r.lane_changes,
+                "latency_p50": float(np.median(r.latency_s)) if r.latency_s else None,
+                "prompt_tokens": sum(r.prompt_tokens),
+                "completion_tokens": sum(r.completion_tokens),
+                "fallbacks": r.statuses.count(DecodeStatus.FALLBACK),
+                "error": r.error,
+                "wall_seconds": r.wall_seconds,
+            }
+            for r in self.records
+        ]
+        return pd.DataFrame(rows)
+
+    def summary_dataframe(self) -> pd.DataFrame:
+        """One row per (agent, setting) with every metric of `Summary`, flattened.
+
+        Raises:
+            MissingDependencyError: pandas is not installed.
+        """
+        pd = _pandas()
+        rows = []
+        for s in self.summaries():
+            row = s.model_dump(exclude={"agent", "success_steps"})
+            row = {"agent": s.agent.name, **row}
+            q = s.success_steps
+            for name in ("min", "q1", "median", "q3", "max"):
+                row[f"ss_{name}"] = getattr(q, name) if q is not None else None
+            rows.append(row)
+        return pd.DataFrame(rows)
+
+    def to_markdown(self) -> str:
+        """The metrics as a markdown table, one row per (agent, setting), notes below."""
+        header = (
+            "| agent | setting | episodes | SR | SS min / Q1 / median / Q3 / max | collisions "
+            "| speed (m/s) | lane changes | latency p50 / p95 (s) | tokens in / out "
+            "| parsed / reasked / fallback |"
+        )
+        lines = [header, "|" + "---|" * 11]
+        for s in self.summaries():
+            setting = s.setting if s.env_id == "highway-v0" else f"{s.setting} ({s.env_id})"
+            episodes = str(s.episodes) + (f" ({s.errors} errors)" if s.errors else "")
+            lines.append(
+                f"| {s.agent.name} | {setting} | {episodes} | {s.success_rate:.0%} "
+                f"| {s.success_steps if s.success_steps else '–'} | {s.collision_rate:.0%} "
+                f"| {_fmt(s.mean_speed, '.1f')} | {s.lane_changes:.1f} "
+                f"| {_fmt(s.latency_p50, '.3g')} / {_fmt(s.latency_p95, '.3g')} "
+                f"| {_fmt(s.prompt_tokens, '.0f')} / {_fmt(s.completion_tokens, '.0f')} "
+                f"| {s.parsed} / {s.reasked} / {s.fallback} |"
+            )
+        if not self.summaries():
+            lines.append("| (no episodes) |" + " |" * 10)
+        text = "\n".join(lines) + "\n"
+        if self.notes:
+            text += "\n" + "\n".join(f"- {note}" for note in self.notes) + "\n"
+        return text
+
+    def to_json(self) -> str:
+        """The report (records and summaries) as indented JSON."""
+        data = {
+            "summaries": [s.model_dump(mode="json") for s in self.summaries()],
+            "notes": self.notes,
+            "records": [r.model_dump(mode="json") for r in self.records],
+        }
+        return json.dumps(data, indent=2) + "\n"
+
+    @classmethod
+    def from_records(
+        cls, records: Iterable[EpisodeRecord], notes: Iterable[str] = ()
+    ) -> EvaluationReport:
+        """A report of ``records`` (kept in the order given)."""
+        return cls(records=list(records), notes=list(notes))
+
+    def _repr_markdown_(self) -> str:
+        return self.to_markdown()
+
+
+def fingerprint(data: Any) -> str:
+    """A short, stable hash of JSON-serialisable ``data``."""
+    text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _pandas() -> Any:
+    try:
+        import pandas as pd
+    except ImportError as exc:
+        raise MissingDependencyError("pandas", "plots", "EvaluationReport DataFrames") from exc
+    return pd

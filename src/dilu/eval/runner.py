@@ -1,0 +1,306 @@
+"""Where evaluation episodes run: in turn, on threads, on a local process pool, or on Ray.
+
+Every runner executes the same `run_task` on the same picklable `EpisodeTask`, and a
+task builds its own agent and environment, so the records are identical whichever
+runner ran them. Threads suit LLM-bound agents (the model call is I/O and the calls of
+concurrent episodes overlap); processes and Ray suit CPU-bound ones.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures as cf
+import logging
+import multiprocessing
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from dilu.config import HighwaySetting
+from dilu.envs.base import Environment
+from dilu.episode import run_episode
+from dilu.errors import ConfigError, DiLuError, MissingDependencyError
+from dilu.eval.report import AgentInfo, Detail, EpisodeRecord
+from dilu.llm.base import LLMClient
+from dilu.policy import Policy
+
+__all__ = [
+    "AgentFactory",
+    "EnvFactory",
+    "EpisodeTask",
+    "ProcessRunner",
+    "RayRunner",
+    "Runner",
+    "SequentialRunner",
+    "ThreadRunner",
+    "highway_env",
+    "make_runner",
+    "run_task",
+]
+
+logger = logging.getLogger(__name__)
+
+AgentFactory = Callable[[], Policy]
+"""Makes a fresh driver; called once per episode (in the worker that runs it)."""
+
+EnvFactory = Callable[[HighwaySetting, bool], Environment]
+"""Makes a fresh environment for a setting; the flag asks for rendering (videos)."""
+
+
+def highway_env(setting: HighwaySetting, render: bool = False) -> Environment:
+    """The default environment factory: `HighwayEnvironment` (smooth frames when rendering)."""
+    from dilu.envs.highway import HighwayEnvironment
+
+    return HighwayEnvironment(setting, render=render, record_substeps=render)
+
+
+@dataclass(frozen=True)
+class EpisodeTask:
+    """Everything one worker needs to run and record one episode.
+
+    Attributes:
+        agent: the agent factory (picklable for the process and Ray runners).
+        info: the agent as records describe it.
+        setting: the full setting.
+        seed: the environment seed.
+        max_steps: decision limit, if any.
+        env_factory: the environment factory (picklable likewise).
+        detail: how much of the episode the record keeps.
+        fingerprint: the task's fingerprint, stored in the record.
+        video: where to write the episode's video (``None`` for no video).
+        video_name: the video's name as the record gives it.
+    """
+
+    agent: AgentFactory
+    info: AgentInfo
+    setting: HighwaySetting
+    seed: int
+    max_steps: int | None
+    env_factory: EnvFactory
+    detail: Detail
+    fingerprint: str
+    video: str | None = None
+    video_name: str | None = None
+
+
+def run_task(task: EpisodeTask) -> EpisodeRecord:
+    """Build the task's agent and environment, run the episode and record it.
+
+    Failures while driving become an episode with outcome ``error``; failures while
+    building the agent or environment raise, since every other episode would fail too.
+    """
+    policy = task.agent()
+    if not isinstance(policy, Policy):
+        raise ConfigError(
+            f"the factory of agent {task.info.name!r} returned {type(policy).__name__}, "
+            "not a dilu.Policy"
+        )
+    env = task.env_factory(task.setting, task.video is not None)
+    frames: list[np.ndarray] | None = (
+        [] if task.video is not None and not hasattr(env, "take_frames") else None
+    )
+    try:
+        result = run_episode(policy, env, task.seed, max_steps=task.max_steps, frames=frames)
+        video = _write_video(task, env, frames, len(result.steps)) if task.video else None
+    finally:
+        env.close()
+        _release(policy)
+    record = EpisodeRecord.from_episode(
+        result,
+        agent=task.info,
+        env_id=task.setting.env_id,
+        seed=task.seed,
+        max_steps=task.max_steps,
+        task_fingerprint=task.fingerprint,
+        detail=task.detail,
+    )
+    if video is not None:
+        record.video = video
+    return record
+
+
+def _write_video(
+    task: EpisodeTask, env: Environment, frames: list[np.ndarray] | None, decisions: int
+) -> str | None:
+    assert task.video is not None
+    fps = task.setting.policy_frequency
+    if frames is None:
+        frames = list(env.take_frames())  # type: ignore[attr-defined]
+        per_decision = max(1, round((len(frames) - 1) / max(decisions, 1)))
+        fps = per_decision * task.setting.policy_frequency
+    if not frames:
+        logger.warning("no frames for the video of %s seed %s", task.info.name, task.seed)
+        return None
+    try:
+        from dilu.eval.video import write_video
+
+        Path(task.video).parent.mkdir(parents=True, exist_ok=True)
+        write_video(frames, Path(task.video), fps=fps)
+    except (DiLuError, OSError) as exc:
+        logger.warning("could not write the video %s: %s", task.video, exc)
+        return None
+    return task.video_name or task.video
+
+
+def _release(policy: Policy) -> None:
+    llm = getattr(policy, "llm", None)
+    if isinstance(llm, LLMClient):
+        try:
+            llm.close()
+        except Exception:  # noqa: BLE001 - releasing must not hide the episode's result
+            logger.debug("closing the LLM client failed", exc_info=True)
+
+
+class Runner(ABC):
+    """Runs episode tasks and yields their records as they finish.
+
+    Args:
+        workers: episodes run at once.
+    """
+
+    kind: str = "runner"
+
+    def __init__(self, workers: int = 1) -> None:
+        if workers < 1:
+            raise ConfigError(f"workers must be at least 1, got {workers}")
+        self.workers = workers
+
+    @abstractmethod
+    def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
+        """Run every task; yield each record when its episode ends (in any order)."""
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(workers={self.workers})"
+
+
+class SequentialRunner(Runner):
+    """Runs the episodes one after another in this process."""
+
+    kind = "sequential"
+
+    def __init__(self, workers: int = 1) -> None:
+        super().__init__(1)
+
+    def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
+        """Run the tasks in order."""
+        for task in tasks:
+            yield run_task(task)
+
+
+class _PoolRunner(Runner):
+    def _executor(self) -> cf.Executor:
+        raise NotImplementedError
+
+    def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
+        """Run the tasks ``workers`` at a time; a failing task cancels those not started."""
+        if not tasks:
+            return
+        executor = self._executor()
+        try:
+            futures = [executor.submit(run_task, t) for t in tasks]
+            for future in cf.as_completed(futures):
+                yield future.result()
+        finally:
+            executor.shutdown(wait=True, cancel_futures=True)
+
+
+class ThreadRunner(_PoolRunner):
+    """Runs ``workers`` episodes at once on threads of this process.
+
+    Each episode has its own agent and environment; the environment steps take
+    turns on the interpreter lock while LLM requests overlap, so LLM-bound
+    evaluations speed up nearly by ``workers``.
+    """
+
+    kind = "thread"
+
+    def _executor(self) -> cf.Executor:
+        return cf.ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="dilu-eval")
+
+
+class ProcessRunner(_PoolRunner):
+    """Runs ``workers`` episodes at once on a local process pool (``spawn`` start method).
+
+    Agent and environment factories must be picklable (an `AgentSpec`, a
+    module-level function).
+    """
+
+    kind = "process"
+
+    def _executor(self) -> cf.Executor:
+        context = multiprocessing.get_context("spawn")
+        return cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
+
+
+class RayRunner(Runner):
+    """Runs the episodes as Ray tasks, one CPU each, ``workers`` at a time.
+
+    Connects to a running Ray cluster when ``address`` is given (or one is already
+    initialised); otherwise starts a local one with ``workers`` CPUs and stops it
+    when the run ends.
+
+    Args:
+        workers: episodes at once on a local cluster.
+        address: a Ray cluster address, e.g. ``"auto"``.
+    """
+
+    kind = "ray"
+
+    def __init__(self, workers: int = 1, address: str | None = None) -> None:
+        super().__init__(workers)
+        self.address = address
+
+    def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
+        """Submit every task and yield records as Ray finishes them."""
+        try:
+            import ray
+        except ImportError as exc:
+            raise MissingDependencyError("ray", "ray", "The Ray runner") from exc
+        if not tasks:
+            return
+        started = False
+        if not ray.is_initialized():
+            options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+            if self.address is not None:
+                ray.init(address=self.address, **options)
+            else:
+                ray.init(num_cpus=self.workers, **options)
+            started = True
+        try:
+            remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+            pending = [remote.remote(t) for t in tasks]
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                for ref in done:
+                    yield ray.get(ref)
+        finally:
+            if started:
+                ray.shutdown()
+
+
+_RUNNERS: dict[str, type[Runner]] = {
+    "sequential": SequentialRunner,
+    "thread": ThreadRunner,
+    "process": ProcessRunner,
+    "ray": RayRunner,
+}
+
+
+def make_runner(kind: str | Runner = "sequential", workers: int = 1) -> Runner:
+    """The runner named ``kind`` (``sequential``, ``thread``, ``process`` or ``ray``).
+
+    A `Runner` instance passes through unchanged.
+
+    Raises:
+        ConfigError: the kind is unknown or ``workers`` is below 1.
+    """
+    if isinstance(kind, Runner):
+        return kind
+    cls = _RUNNERS.get(kind)
+    if cls is None:
+        raise ConfigError(f"unknown runner {kind!r}: use one of {sorted(_RUNNERS)}")
+    return cls(workers)
+

@@ -1,0 +1,69 @@
+"""The safety guard: a physics check that vetoes plainly unsafe actions before they run."""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING
+
+from pydantic import BaseModel, ConfigDict
+
+from dilu.types import Action, Scene
+
+if TYPE_CHECKING:
+    from dilu.reflect.teacher import TeacherDriver
+
+__all__ = ["SafetyGuard", "Veto"]
+
+
+class Veto(BaseModel):
+    """A vetoed action and its replacement."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    proposed: Action
+    replacement: Action
+    reason: str
+
+
+class SafetyGuard:
+    """Vetoes an action the teacher's gap and time-to-collision tests find plainly unsafe.
+
+    The replacement is the teacher's own choice when that is safe; otherwise the
+    available action whose assessment leaves the largest time to collision (then the
+    largest gap). The guard only vetoes: an action that passes is left alone, so the
+    LLM still drives.
+
+    Args:
+        judge: the rule-based driver whose `assess` decides; defaults to `TeacherDriver()`.
+    """
+
+    def __init__(self, judge: TeacherDriver | None = None) -> None:
+        if judge is None:
+            from dilu.reflect.teacher import TeacherDriver
+
+            judge = TeacherDriver()
+        self.judge = judge
+
+    def review(self, scene: Scene, action: Action) -> Veto | None:
+        """Return a veto if ``action`` is unsafe in ``scene``, else ``None``."""
+        verdict = self.judge.assess(scene, action)
+        if verdict.safe:
+            return None
+        preferred = self.judge.decide(scene).action
+        if preferred != action and self.judge.assess(scene, preferred).safe:
+            return Veto(proposed=action, replacement=preferred, reason=verdict.reason)
+        best = max(
+            (a for a in scene.available_actions if a != action),
+            key=lambda a: _margin(self.judge, scene, a),
+            default=None,
+        )
+        if best is None:
+            return None
+        return Veto(proposed=action, replacement=best, reason=verdict.reason)
+
+
+def _margin(judge: TeacherDriver, scene: Scene, action: Action) -> tuple[bool, float, float]:
+    a = judge.assess(scene, action)
+    ttc = a.min_ttc_s if a.min_ttc_s is not None else math.inf
+    gap = a.min_gap_m if a.min_gap_m is not None else math.inf
+    return (a.safe, ttc, gap)
