@@ -1,12 +1,22 @@
 site_name: dilu
 site_description: LLM driving agents that reason with recalled experience and learn by reflection
-repo_url: ""
 strict: true
 theme:
   name: material
   features:
     - navigation.sections
+    - navigation.top
     - content.code.copy
+# The hook and its folder are build tooling, not pages.
+exclude_docs: |
+  hooks/
+hooks:
+  - docs/hooks/cli_help.py
+validation:
+  omitted_files: warn
+  absolute_links: warn
+  unrecognized_links: warn
+  anchors: warn
 markdown_extensions:
   - admonition
   - tables
@@ -27,6 +37,10 @@ plugins:
             docstring_style: google
             show_source: false
             members_order: source
+            show_signature_annotations: true
+            separate_signature: true
+            show_root_heading: true
+            heading_level: 3
 nav:
   - Home: index.md
   - Quick start: quickstart.md
@@ -36,6 +50,7 @@ nav:
       - Memory store: interfaces/memory.md
       - Descriptor: interfaces/descriptor.md
       - Environment, decoder, reflector: interfaces/others.md
+  - Examples: examples.md
   - Command line: cli.md
   - Evaluation protocol: protocol.md
   - API reference: api.md

@@ -1,14 +1,18 @@
-"""Plug your own model into dilu by subclassing `LLMClient`.
+"""Drive with your own model: subclass `LLMClient` and hand it to `DriverAgent`.
 
-This client wraps any Python callable that maps a prompt string to text: a local
-pipeline, a call into another SDK, a rule system. Here the callable is a toy that
-always keeps the lane, so the example runs anywhere; replace `keep_lane` with yours.
+`ChatFunctionClient` wraps any function that takes OpenAI-style chat messages and a
+token limit and returns the answer text: a transformers pipeline, another vendor's
+SDK, a rule system. The stand-in used here, `cautious_rules`, reads the scenario
+text and answers in the format the agent expects, so the example runs anywhere
+without a model; pass your own function instead.
 
-Run: python examples/custom_llm_client.py
+Run: python examples/custom_llm_client.py [--max-steps N]
 """
 
 from __future__ import annotations
 
+import argparse
+import re
 import time
 from collections.abc import Callable, Sequence
 
@@ -18,16 +22,27 @@ from dilu import (
     GenerationSettings,
     HighwayEnvironment,
     LLMClient,
+    LLMError,
     Message,
 )
+from dilu.errors import LLMTimeoutError
+from dilu.testing import check_llm_client
+
+ChatFunction = Callable[[list[dict[str, str]], int], str]
+"""``chat(messages, max_tokens) -> text``, with messages as ``{"role": ..., "content": ...}``."""
 
 
-class CallableClient(LLMClient):
-    """An `LLMClient` over a plain ``prompt -> text`` function."""
+class ChatFunctionClient(LLMClient):
+    """An `LLMClient` over a plain chat function.
 
-    def __init__(self, generate: Callable[[str], str], name: str = "my-model") -> None:
-        self._generate = generate
+    Token counts are words, which is close enough for budgets and reports; use your
+    tokenizer instead if you have one.
+    """
+
+    def __init__(self, chat: ChatFunction, name: str, max_tokens: int = 256) -> None:
+        self._chat = chat
         self._name = name
+        self._max_tokens = max_tokens
 
     @property
     def model_name(self) -> str:
@@ -36,28 +51,79 @@ class CallableClient(LLMClient):
     def complete(
         self, messages: Sequence[Message], settings: GenerationSettings | None = None
     ) -> Completion:
-        prompt = "\n\n".join(f"[{m.role}]\n{m.content}" for m in messages)
-        if settings is not None and settings.choices:
-            # A re-ask: the answer must be exactly one of these action ids.
-            prompt += "\nAnswer with one of: " + ", ".join(settings.choices)
+        settings = settings or GenerationSettings()
+        max_tokens = settings.max_tokens or self._max_tokens
+        payload = [{"role": m.role, "content": m.content} for m in messages]
+        if settings.choices:
+            # A re-ask: the whole answer must be one of these action ids. A backend that
+            # can constrain decoding enforces it; this one passes it on as an instruction.
+            payload.append({"role": "system", "content": "Answer: " + " | ".join(settings.choices)})
         started = time.perf_counter()
-        text = self._generate(prompt)
+        try:
+            text = self._chat(payload, max_tokens)
+        except TimeoutError as exc:
+            raise LLMTimeoutError(f"{self._name} did not answer in time: {exc}") from exc
+        except Exception as exc:
+            # Any failure becomes an LLMError: the agent then records it and falls back to
+            # a safe action instead of stopping the episode.
+            raise LLMError(f"{self._name} failed: {type(exc).__name__}: {exc}") from exc
         return Completion(
             text=text,
             model=self._name,
-            prompt_tokens=len(prompt.split()),
+            prompt_tokens=sum(len(m["content"].split()) for m in payload),
             completion_tokens=len(text.split()),
             latency_s=time.perf_counter() - started,
+            finish_reason="stop",
         )
 
 
-def keep_lane(prompt: str) -> str:
-    return "Nothing forces a change, so I hold my lane and speed.\nFinal decision: 1"
+_EGO_SPEED = re.compile(r"Your speed is ([\d.]+) m/s")
+_AHEAD = re.compile(r"in your lane, ([\d.]+) m ahead: speed ([\d.]+) m/s")
+_ACTION = re.compile(r"^([0-4]) ([A-Z_]+):", re.MULTILINE)
+
+
+def cautious_rules(messages: list[dict[str, str]], max_tokens: int) -> str:
+    """A stand-in for a model: slow down when the car ahead is close, else speed up or keep."""
+    last = messages[-1]["content"]
+    if last.startswith("Answer: "):  # a re-ask lists the only valid answers
+        return last.removeprefix("Answer: ").split(" | ")[0]
+    question = next(m["content"] for m in reversed(messages) if m["role"] == "user")
+    available = {name: int(i) for i, name in _ACTION.findall(question)}
+    ego = _EGO_SPEED.search(question)
+    ahead = _AHEAD.search(question)
+    speed = float(ego.group(1)) if ego else 0.0
+    if ahead is None:
+        reason, wanted = "My lane is clear ahead, so I can speed up.", "FASTER"
+    else:
+        gap, their_speed = float(ahead.group(1)), float(ahead.group(2))
+        headway = gap / max(speed, 0.1)
+        if headway < 2.0 and speed >= their_speed:
+            reason = f"The car ahead is {gap:.0f} m away ({headway:.1f} s) and not faster than me."
+            wanted = "SLOWER"
+        elif headway > 4.0:
+            reason, wanted = f"The car ahead is {gap:.0f} m away, a safe gap.", "FASTER"
+        else:
+            reason, wanted = f"The car ahead is {gap:.0f} m away; I keep my speed.", "IDLE"
+    action = available.get(wanted, available.get("IDLE", 1))
+    words = f"{reason}\nFinal decision: {action}".split(" ")
+    return " ".join(words[:max_tokens])
 
 
 if __name__ == "__main__":
-    agent = DriverAgent(CallableClient(keep_lane), few_shot=0)
+    parser = argparse.ArgumentParser(description="Drive an episode with a custom LLM client.")
+    parser.add_argument("--max-steps", type=int, default=10, help="decisions at most")
+    args = parser.parse_args()
+
+    client = ChatFunctionClient(cautious_rules, name="cautious-rules")
+    check_llm_client(client)  # the contract the built-in clients pass
+
+    agent = DriverAgent(client, few_shot=0)  # no memory: zero-shot
     with HighwayEnvironment("lane-4-density-2") as env:
-        result = agent.run_episode(env, seed=5838, max_steps=5)
+        result = agent.run_episode(env, seed=5838, max_steps=args.max_steps)
+
+    print("The question of the first decision:\n" + result.steps[0].decision.prompt[-1].content)
+    print("\nDecisions:")
+    for step in result.steps:
+        first_line = step.decision.raw_text.splitlines()[0] if step.decision.raw_text else ""
+        print(f"  {step.step:2d} {step.decision.action.name:<10} {first_line}")
     print(f"{agent.name}: {result.success_steps} steps, {result.outcome.value}")
-    print(result.steps[0].decision.prompt[-1].content)

@@ -1,26 +1,39 @@
 """A first episode: the embedded model, the five seed experiences, and the protocol's setting.
 
-Run: python examples/quickstart.py [MAX_STEPS]
+Everything runs offline on a CPU. The embedded model is tiny (it exercises the loop
+rather than driving well); point `OpenAICompatibleClient` at a real model to see
+the agent drive.
+
+Run: python examples/quickstart.py [--max-steps N] [--seed SEED]
 """
 
 from __future__ import annotations
 
-import sys
+import argparse
 
 from dilu import DriverAgent, HighwayEnvironment, LlamaCppClient
 from dilu.memory import FaissMemoryStore, load_seed_experiences
 
-max_steps = int(sys.argv[1]) if len(sys.argv) > 1 else 30
+parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+parser.add_argument("--max-steps", type=int, default=30, help="decisions at most (30 = full)")
+parser.add_argument("--seed", type=int, default=5838, help="environment seed")
+args = parser.parse_args()
 
+# The memory the agent recalls from: the five hand-written experiences dilu ships.
 memory = FaissMemoryStore()
 memory.add(load_seed_experiences())
+
+# Recall three experiences per decision and place them in the prompt as examples.
 agent = DriverAgent(LlamaCppClient(), memory, few_shot=3)
 
 with HighwayEnvironment("lane-4-density-2") as env:
-    result = agent.run_episode(env, seed=5838, max_steps=max_steps)
+    result = agent.run_episode(env, seed=args.seed, max_steps=args.max_steps)
 
 for step in result.steps:
     d = step.decision
-    print(f"step {step.step}: {d.action.name:<10} {d.status.value:<8} {d.latency_s:.2f} s")
+    print(f"step {step.step:2d}: {d.action.name:<10} {d.status.value:<8} {d.latency_s:5.2f} s")
 print(f"success steps: {result.success_steps}, outcome: {result.outcome.value}")
-print("last reasoning:\n" + result.steps[-1].decision.raw_text)
+if result.error:
+    print(f"error: {result.error}")
+if result.steps:
+    print("reasoning behind the last decision:\n" + result.steps[-1].decision.raw_text)

@@ -216,6 +216,17 @@ def test_list_models_and_wait_until_ready(server: FakeOpenAIServer) -> None:
     assert time.perf_counter() - start < 2
 
 
+def test_fake_server_scripts_cycle_see_the_request_and_report_script_errors() -> None:
+    with FakeOpenAIServer(reply=["a", "b"]) as server:
+        client = make_client(server)
+        assert [client.complete(MESSAGES).text for _ in range(3)] == ["a", "b", "a"]
+    with FakeOpenAIServer(reply=lambda r: r.last_user_message.upper()) as server:
+        assert make_client(server).complete(MESSAGES).text == MESSAGES[1].content.upper()
+    with FakeOpenAIServer(reply=lambda r: str(1 / 0)) as server:
+        with pytest.raises(LLMResponseError, match="reply script raised ZeroDivisionError"):
+            make_client(server, max_retries=0).complete(MESSAGES)
+
+
 # -- API keys --------------------------------------------------------------------
 
 
@@ -283,6 +294,13 @@ def test_key_never_appears_in_any_error_or_log(caplog: pytest.LogCaptureFixture)
     assert all(SECRET not in m for m in messages)
     assert caplog.records  # the retries were logged
     assert all(SECRET not in r.getMessage() for r in caplog.records)
+
+
+def test_password_in_url_is_not_shown() -> None:
+    client = new_client(f"http://user:hunter2@127.0.0.1:{free_port()}/v1", max_retries=0)
+    with pytest.raises(LLMConnectionError) as info:
+        client.complete(MESSAGES)
+    assert "hunter2" not in str(info.value) + repr(client)
 
 
 # -- retries ---------------------------------------------------------------------
@@ -455,6 +473,8 @@ def test_bad_call_input_raises_config_error(server: FakeOpenAIServer) -> None:
     client = make_client(server, choice_mode="grammar")
     with pytest.raises(ConfigError, match="messages is empty"):
         client.complete([])
+    with pytest.raises(ConfigError, match=r"messages\[0\] is a dict"):
+        client.complete([{"role": "user", "content": "hi"}])  # type: ignore[list-item]
     with pytest.raises(ConfigError, match="choices is empty"):
         client.complete(MESSAGES, GenerationSettings(choices=[]))
     with pytest.raises(ConfigError, match="max_tokens"):

@@ -69,6 +69,16 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--temperature", type=float, default=0.0)
     g.add_argument("--max-tokens", type=int, default=None, help="most tokens per answer")
     g.add_argument("--timeout", type=float, default=60.0, help="seconds per request (openai)")
+    g.add_argument(
+        "--max-retries", type=int, default=3, help="retries on timeouts, 429 and 5xx (openai)"
+    )
+    g.add_argument(
+        "--choice-mode",
+        choices=["none", "grammar", "guided_choice"],
+        default="none",
+        help="how a re-ask constrains the answer to the action ids (openai): a llama.cpp "
+        "grammar, vLLM's guided_choice, or only the prompt's instruction",
+    )
 
 
 def build_llm(args: argparse.Namespace) -> LLMClient:
@@ -82,6 +92,8 @@ def build_llm(args: argparse.Namespace) -> LLMClient:
             "api_key_env": args.api_key_env,
             "temperature": args.temperature,
             "timeout": args.timeout,
+            "max_retries": args.max_retries,
+            "choice_mode": args.choice_mode,
         }
         if args.max_tokens:
             kwargs["max_tokens"] = args.max_tokens
@@ -105,6 +117,9 @@ def llm_description(args: argparse.Namespace) -> dict[str, Any]:
             "api_key_set": bool(os.environ.get(args.api_key_env or "")),
             "temperature": args.temperature,
             "max_tokens": args.max_tokens,
+            "timeout": args.timeout,
+            "max_retries": args.max_retries,
+            "choice_mode": args.choice_mode,
         }
     return {
         "backend": "embedded",

@@ -1,1 +1,76 @@
-"""Evaluation: the paper's protocol as an API, runners, metrics, plots and videos."""
+"""Evaluation: the paper's protocol as an API, runners, metrics, plots and videos.
+
+`evaluate` runs drivers on settings and seeds and returns an `EvaluationReport`;
+`run_experiment` does the same for an `ExperimentConfig` read by `load_config`
+(what ``dilu eval CONFIG`` runs). Plots live in `dilu.eval.plots` and the RL
+baseline in `dilu.eval.rl`, which load matplotlib and stable-baselines3 on use.
+"""
+
+from __future__ import annotations
+
+from dilu.eval.baselines import idle_agent, rl_agent, teacher_agent
+from dilu.eval.config import (
+    AgentSpec,
+    EmbeddedLLMSpec,
+    ExperimentConfig,
+    OpenAILLMSpec,
+    RunnerSpec,
+    ScriptedLLMSpec,
+    VideoSpec,
+    baseline_specs,
+    load_config,
+    parse_config,
+)
+from dilu.eval.memory import memory_subset
+from dilu.eval.protocol import evaluate, run_experiment
+from dilu.eval.report import (
+    VOLATILE_FIELDS,
+    AgentInfo,
+    EpisodeRecord,
+    EvaluationReport,
+    Quartiles,
+    Summary,
+)
+from dilu.eval.runner import (
+    EpisodeTask,
+    ProcessRunner,
+    RayRunner,
+    Runner,
+    SequentialRunner,
+    ThreadRunner,
+    highway_env,
+    make_runner,
+)
+
+__all__ = [
+    "VOLATILE_FIELDS",
+    "AgentInfo",
+    "AgentSpec",
+    "EmbeddedLLMSpec",
+    "EpisodeRecord",
+    "EpisodeTask",
+    "EvaluationReport",
+    "ExperimentConfig",
+    "OpenAILLMSpec",
+    "ProcessRunner",
+    "Quartiles",
+    "RayRunner",
+    "Runner",
+    "RunnerSpec",
+    "ScriptedLLMSpec",
+    "SequentialRunner",
+    "Summary",
+    "ThreadRunner",
+    "VideoSpec",
+    "baseline_specs",
+    "evaluate",
+    "highway_env",
+    "idle_agent",
+    "load_config",
+    "make_runner",
+    "memory_subset",
+    "parse_config",
+    "rl_agent",
+    "run_experiment",
+    "teacher_agent",
+]

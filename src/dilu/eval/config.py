@@ -68,18 +68,20 @@ class EmbeddedLLMSpec(_Spec):
         model_path: a GGUF file; ``None`` is the packaged default model.
         temperature: sampling temperature.
         max_tokens: most tokens per answer; ``None`` is the client's default.
+        n_threads: CPU threads for the model; ``None`` is all cores.
     """
 
     kind: Literal["embedded"] = "embedded"
     model_path: str | None = None
     temperature: float = Field(0.0, ge=0)
     max_tokens: int | None = Field(None, ge=1)
+    n_threads: int | None = Field(None, ge=1)
 
     def build(self) -> LLMClient:
         """Load the model."""
         from dilu.llm.llama_cpp import LlamaCppClient
 
-        kwargs: dict[str, Any] = {"temperature": self.temperature}
+        kwargs: dict[str, Any] = {"temperature": self.temperature, "n_threads": self.n_threads}
         if self.max_tokens is not None:
             kwargs["max_tokens"] = self.max_tokens
         return LlamaCppClient(self.model_path, **kwargs)

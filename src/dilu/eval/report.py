@@ -279,8 +279,9 @@ class Summary(_Model):
         mean_speed: mean over episodes of the ego's mean speed (m/s).
         lane_changes: mean lane changes per episode.
         decisions: decisions over all episodes.
-        latency_p50: median decision latency (s).
-        latency_p95: 95th-percentile decision latency (s).
+        latency_p50: median decision latency (s); ``None`` when the policy does not
+            time its decisions (they all record 0).
+        latency_p95: 95th-percentile decision latency (s), likewise.
         prompt_tokens: mean prompt tokens per decision.
         completion_tokens: mean completion tokens per decision.
         parsed: decisions whose action parsed from the first answer.
@@ -324,7 +325,9 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
     if any(r.agent.name != first.agent.name or r.setting != first.setting for r in records):
         raise ValueError("summarise() takes the records of one agent on one setting")
     n = len(records)
+    # Policies that do not time their decisions record 0: report "not measured".
     latencies = [x for r in records for x in r.latency_s]
+    timed = any(x > 0 for x in latencies)
     prompt = [x for r in records for x in r.prompt_tokens]
     completion = [x for r in records for x in r.completion_tokens]
     statuses = [s for r in records for s in r.statuses]
@@ -341,8 +344,8 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
         mean_speed=float(np.mean(speeds)) if speeds else None,
         lane_changes=float(np.mean([r.lane_changes for r in records])),
         decisions=len(latencies),
-        latency_p50=float(np.percentile(latencies, 50)) if latencies else None,
-        latency_p95=float(np.percentile(latencies, 95)) if latencies else None,
+        latency_p50=float(np.percentile(latencies, 50)) if timed else None,
+        latency_p95=float(np.percentile(latencies, 95)) if timed else None,
         prompt_tokens=float(np.mean(prompt)) if prompt else None,
         completion_tokens=float(np.mean(completion)) if completion else None,
         parsed=statuses.count(DecodeStatus.PARSED),
@@ -482,7 +485,7 @@ class EvaluationReport(_Model):
                 f"| {s.agent.name} | {setting} | {episodes} | {s.success_rate:.0%} "
                 f"| {s.success_steps if s.success_steps else '–'} | {s.collision_rate:.0%} "
                 f"| {_fmt(s.mean_speed, '.1f')} | {s.lane_changes:.1f} "
-                f"| {_fmt(s.latency_p50, '.3g')} / {_fmt(s.latency_p95, '.3g')} "
+                f"| {_fmt(s.latency_p50, '.2f')} / {_fmt(s.latency_p95, '.2f')} "
                 f"| {_fmt(s.prompt_tokens, '.0f')} / {_fmt(s.completion_tokens, '.0f')} "
                 f"| {s.parsed} / {s.reasked} / {s.fallback} |"
             )

@@ -110,7 +110,11 @@ class OpenAICompatibleClient(LLMClient):
     ``max_retries`` times with exponential backoff and full jitter; a 429's
     ``Retry-After`` is honoured, capped at ``backoff_max``. A malformed body is retried
     once. 401/403, a too-long prompt and other 4xx answers fail at once. Error messages
-    name the URL and never the API key.
+    name the URL and never the API key (nor a password in the URL).
+
+    The sync client is thread-safe. `acomplete` keeps one connection pool per event
+    loop; ``await client.aclose()`` (or ``async with client:``) before a loop ends
+    releases that loop's connections.
 
     Args:
         base_url: the API root, usually ending in ``/v1``.
@@ -384,6 +388,12 @@ class OpenAICompatibleClient(LLMClient):
     ) -> dict[str, Any]:
         if not messages:
             raise ConfigError("messages is empty; send at least one message")
+        for i, m in enumerate(messages):
+            if not isinstance(m, Message):
+                raise ConfigError(
+                    f"messages[{i}] is a {type(m).__name__}, not a dilu.types.Message; "
+                    "build it with Message(role=..., content=...)"
+                )
         s = settings or GenerationSettings()
         max_tokens = s.max_tokens if s.max_tokens is not None else self._max_tokens
         temperature = s.temperature if s.temperature is not None else self._temperature

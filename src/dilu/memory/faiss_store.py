@@ -130,9 +130,13 @@ def _dilu_version() -> str:
 
 
 def _choose_nlist(n: int) -> int:
-    # About 4·sqrt(n) lists, as a power of two, so each list holds a few hundred vectors.
-    target = max(16.0, 4.0 * math.sqrt(n))
-    return int(min(65536, 2 ** round(math.log2(target))))
+    # About 4·sqrt(n) lists as a power of two, but never fewer than 39 training points
+    # per list (FAISS's own minimum for k-means), so each list holds a few hundred.
+    target = max(16.0, min(4.0 * math.sqrt(n), n / 39.0))
+    nlist = 2 ** round(math.log2(target))
+    while nlist > 16 and nlist * 39 > n:
+        nlist //= 2
+    return int(min(65536, nlist))
 
 
 def _default_nprobe(nlist: int) -> int:

@@ -170,9 +170,16 @@ class FakeOpenAIServer:
         host: address to bind.
         port: port to bind; 0 picks a free one.
 
+    A reply function that raises makes the server answer 500 with the exception's
+    text, so a broken script shows up in the client's error.
+
     Example:
+        >>> from dilu.llm import OpenAICompatibleClient
+        >>> from dilu.types import Message
         >>> with FakeOpenAIServer(reply="Final decision: 1") as server:
-        ...     client = OpenAICompatibleClient(server.base_url)
+        ...     client = OpenAICompatibleClient(server.base_url, max_retries=0)
+        ...     client.complete([Message(role="user", content="go")]).text
+        'Final decision: 1'
     """
 
     def __init__(
@@ -440,7 +447,11 @@ def _make_handler(server: FakeOpenAIServer) -> type[BaseHTTPRequestHandler]:
                     self.close_connection = True
                     self.connection.shutdown(socket.SHUT_RDWR)
                     return
-                status, headers, raw = server._chat_answer(request, behaviour)
+                try:
+                    status, headers, raw = server._chat_answer(request, behaviour)
+                except Exception as exc:  # a broken reply script: say so in the answer
+                    status, headers = 500, {}
+                    raw = _json(_error(f"reply script raised {exc!r}", "script_error"))
                 self._send(status, headers, raw)
             finally:
                 request.answered_at = time.monotonic()

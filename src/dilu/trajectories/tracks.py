@@ -528,6 +528,7 @@ def _frame_error(path: Path, line_no: int, row: TrackRow, last: int) -> str:
             "in increasing frame order (sort the file by id then frame, or by frame then id)"
         )
     return (
-        f"{where} jumps from frame {last} to frame {row.frame}; each track needs a row for "
-        "every frame between its first and last (fill or split tracks with gaps)"
+        f"{where} jumps from frame {last} to frame {row.frame}; each track needs one row for "
+        "every frame from its first to its last, in increasing frame order (sort the file "
+        "by id then frame, or by frame then id; fill or split tracks that have gaps)"
     )

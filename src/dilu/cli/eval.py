@@ -1,0 +1,112 @@
+"""``dilu eval CONFIG``: run an experiment config and write records, report and plots."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from dilu.errors import ConfigError
+from dilu.types import EpisodeOutcome
+
+__all__ = ["register"]
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``dilu eval``."""
+    p = sub.add_parser(
+        "eval",
+        help="evaluate drivers with the paper's protocol, from an experiment config",
+        description="Run the experiment a config file describes (agents, memories, shots, "
+        "settings, seeds; see configs/ and docs/evaluation.md). Results go to a directory: "
+        "the config, package versions, one JSON line per episode, report.md/json and plots. "
+        "Rerunning into the same directory skips the episodes already recorded.",
+    )
+    p.add_argument("config", help="experiment config (.toml or .json)")
+    p.add_argument("--out", default=None, help="results directory (default: runs/<config name>)")
+    p.add_argument(
+        "--runner",
+        choices=["sequential", "thread", "process", "ray"],
+        default=None,
+        help="where episodes run (default: the config's); thread suits LLM-server agents",
+    )
+    p.add_argument("--workers", type=int, default=None, help="episodes at once")
+    p.add_argument(
+        "--agents", nargs="+", default=None, metavar="NAME",
+        help="run only these agents (baselines included), e.g. to run cheap ones first",
+    )
+    p.add_argument("--settings", nargs="+", default=None, metavar="SETTING",
+                   help="override the config's settings")
+    p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
+    p.add_argument("--max-steps", type=int, default=None, help="override the decision limit")
+    p.add_argument(
+        "--env-id", choices=["highway-v0", "highway-fast-v0"], default=None,
+        help="override the highway-env id (highway-v0 is the protocol)",
+    )
+    p.add_argument(
+        "--video-seeds", type=int, nargs="+", default=None, metavar="SEED",
+        help="write a video of every episode with these seeds",
+    )
+    p.add_argument("--quiet", action="store_true", help="print only the final table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``dilu eval``."""
+    from dilu.eval.config import load_config, parse_config
+    from dilu.eval.protocol import run_experiment
+    from dilu.eval.report import EpisodeRecord
+
+    if args.workers is not None and args.workers < 1:
+        raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    config = load_config(args.config)
+    overrides: dict[str, Any] = {}
+    if args.settings:
+        overrides["settings"] = args.settings
+    if args.seeds:
+        overrides["seeds"] = args.seeds
+    if args.max_steps is not None:
+        overrides["max_steps"] = args.max_steps
+    if args.env_id:
+        overrides["env_id"] = args.env_id
+    if args.video_seeds:
+        overrides["videos"] = {"seeds": args.video_seeds}
+    if overrides:
+        config = parse_config({**config.model_dump(mode="json"), **overrides}, source=args.config)
+    out = Path(args.out) if args.out else Path("runs") / config.name
+
+    count = 0
+
+    def progress(record: EpisodeRecord) -> None:
+        nonlocal count
+        count += 1
+        if args.quiet:
+            return
+        limit = record.max_steps or record.decisions
+        detail = f" ({record.error})" if record.error else ""
+        print(
+            f"[{count}] {record.agent.name} {record.setting} seed {record.seed}: "
+            f"{record.success_steps}/{limit} steps, {record.outcome.value}{detail} "
+            f"in {record.wall_seconds:.1f} s",
+            flush=True,
+        )
+
+    report = run_experiment(
+        config,
+        out,
+        source=args.config,
+        runner=args.runner,
+        workers=args.workers,
+        agents=args.agents,
+        progress=progress,
+    )
+    print(report.to_markdown())
+    print(f"results in {out} ({count} episodes run now, {len(report.records)} in the report)")
+    return 1 if any(r.outcome is EpisodeOutcome.ERROR for r in report.records) else 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    from dilu.cli import main
+
+    sys.exit(main(["eval", *sys.argv[1:]]))

@@ -1,0 +1,174 @@
+"""Plots of an evaluation report: success-steps box plots and success rates, as PNG and SVG.
+
+Figures are drawn on matplotlib's object API (no pyplot state), so plotting is safe
+in threads and never opens a window.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from dilu.errors import MissingDependencyError
+from dilu.eval.report import EpisodeRecord, EvaluationReport
+
+__all__ = ["plot_success_rate", "plot_success_steps", "save_plots"]
+
+_SHOT_COLOURS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860")
+_OTHER_COLOUR = "#B0B0B0"
+
+
+def _figure(width: float, height: float) -> Any:
+    try:
+        from matplotlib.figure import Figure
+    except ImportError as exc:
+        raise MissingDependencyError("matplotlib", "plots", "Evaluation plots") from exc
+    return Figure(figsize=(width, height), layout="constrained")
+
+
+def _max_decisions(records: Sequence[EpisodeRecord]) -> int:
+    limits = [r.max_steps for r in records if r.max_steps is not None]
+    observed = max((r.success_steps for r in records), default=0)
+    if limits:
+        return max(max(limits), observed)
+    return max(30, observed)
+
+
+def plot_success_steps(report: EvaluationReport) -> Any:
+    """Box plots of success steps: one panel per setting.
+
+    DiLu agents with a known memory size and shot count are grouped by memory size,
+    one box per shot count (the paper's figure); every other agent (the baselines)
+    gets its own grey box to the right.
+
+    Returns:
+        A matplotlib ``Figure``.
+
+    Raises:
+        MissingDependencyError: matplotlib is not installed.
+    """
+    settings = report.settings or ["(no episodes)"]
+    fig = _figure(max(6.0, 4.5 * len(settings)), 4.8)
+    axes = fig.subplots(1, len(settings), squeeze=False, sharey=True)[0]
+    ceiling = _max_decisions(report.records)
+    for ax, setting in zip(axes, settings, strict=True):
+        records = report.select(setting=setting)
+        grid = [r for r in records if r.agent.memory_size is not None and r.agent.shots is not None]
+        others = [r for r in records if r not in grid]
+        sizes = sorted({r.agent.memory_size for r in grid if r.agent.memory_size is not None})
+        shots = sorted({r.agent.shots for r in grid if r.agent.shots is not None and r.agent.shots})
+        data: list[list[int]] = []
+        positions: list[float] = []
+        colours: list[str] = []
+        ticks: list[float] = []
+        labels: list[str] = []
+        x = 0.0
+        width = 0.8 / max(len(shots), 1)
+        for size in sizes:
+            group = [r for r in grid if r.agent.memory_size == size]
+            present = [k for k in shots if any(r.agent.shots == k for r in group)] or [0]
+            start = x - width * (len(present) - 1) / 2
+            for i, k in enumerate(present):
+                values = [r.success_steps for r in group if (r.agent.shots or 0) == k]
+                if not values:
+                    continue
+                data.append(values)
+                positions.append(start + i * width)
+                colours.append(_SHOT_COLOURS[shots.index(k) % len(_SHOT_COLOURS)]
+                               if k in shots else _OTHER_COLOUR)
+            ticks.append(x)
+            labels.append(f"memory {size}")
+            x += 1.0
+        for agent in dict.fromkeys(r.agent.name for r in others):
+            data.append([r.success_steps for r in others if r.agent.name == agent])
+            positions.append(x)
+            colours.append(_OTHER_COLOUR)
+            ticks.append(x)
+            labels.append(agent)
+            x += 1.0
+        if data:
+            boxes = ax.boxplot(
+                data, positions=positions, widths=width * 0.9 if grid else 0.6,
+                patch_artist=True, showfliers=True,
+            )
+            for patch, colour in zip(boxes["boxes"], colours, strict=True):
+                patch.set_facecolor(colour)
+                patch.set_alpha(0.85)
+            for median in boxes["medians"]:
+                median.set_color("black")
+        ax.set_xticks(ticks, labels, rotation=30 if len(ticks) > 4 else 0, ha="right"
+                      if len(ticks) > 4 else "center")
+        ax.set_title(setting)
+        ax.set_ylim(-0.5, ceiling + 1)
+        ax.axhline(ceiling, color="#888888", linewidth=0.8, linestyle=":")
+        ax.grid(axis="y", alpha=0.3)
+        if shots:
+            from matplotlib.patches import Patch
+
+            handles = [
+                Patch(facecolor=_SHOT_COLOURS[i % len(_SHOT_COLOURS)], label=f"{k}-shot")
+                for i, k in enumerate(shots)
+            ]
+            ax.legend(handles=handles, title="recalled", loc="lower right", fontsize="small")
+    axes[0].set_ylabel("success steps (decisions before the first collision)")
+    fig.suptitle("Success steps by memory size and shots")
+    return fig
+
+
+def plot_success_rate(report: EvaluationReport) -> Any:
+    """Grouped bars of success rate (%) per setting, one bar per agent.
+
+    Returns:
+        A matplotlib ``Figure``.
+
+    Raises:
+        MissingDependencyError: matplotlib is not installed.
+    """
+    agents = report.agents
+    settings = report.settings
+    fig = _figure(max(6.0, 1.2 + 0.45 * len(agents) * max(len(settings), 1)), 4.5)
+    ax = fig.add_subplot()
+    width = 0.8 / max(len(agents), 1)
+    for i, agent in enumerate(agents):
+        rates = []
+        xs = []
+        for j, setting in enumerate(settings):
+            records = report.select(agent, setting)
+            if records:
+                rates.append(100.0 * sum(r.succeeded for r in records) / len(records))
+                xs.append(j - 0.4 + width * (i + 0.5))
+        bars = ax.bar(xs, rates, width * 0.95, label=agent,
+                      color=_SHOT_COLOURS[i % len(_SHOT_COLOURS)] if i < 6 else None)
+        ax.bar_label(bars, fmt="%.0f", fontsize="x-small", padding=1)
+    ax.set_xticks(range(len(settings)), settings)
+    ax.set_ylim(0, 110)
+    ax.set_ylabel("success rate (%)")
+    ax.set_xlabel("setting")
+    ax.set_title("Success rate by setting")
+    ax.grid(axis="y", alpha=0.3)
+    if agents:
+        ax.legend(title="agent", fontsize="small", loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    return fig
+
+
+def save_plots(report: EvaluationReport, folder: str | os.PathLike[str]) -> list[Path]:
+    """Draw both plots and save each as PNG and SVG in ``folder``.
+
+    Returns:
+        The files written.
+
+    Raises:
+        MissingDependencyError: matplotlib is not installed.
+    """
+    out = Path(folder)
+    out.mkdir(parents=True, exist_ok=True)
+    written: list[Path] = []
+    for name, draw in (("success_steps", plot_success_steps), ("success_rate", plot_success_rate)):
+        fig = draw(report)
+        for suffix in ("png", "svg"):
+            path = out / f"{name}.{suffix}"
+            fig.savefig(path, dpi=150)
+            written.append(path)
+    return written

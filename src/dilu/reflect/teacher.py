@@ -1,0 +1,595 @@
+"""The rule-based expert driver ("teacher"): car-following and MOBIL-style lane-change rules.
+
+It drives as a baseline, judges whether an action is plainly unsafe (for safety
+guards and for vetting LLM corrections), and writes compact step-by-step reasoning
+in the DiLu style, so `dilu.reflect.teacher_reflector.TeacherReflector` can correct
+crashed episodes with no LLM at all.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict
+
+from dilu.decode import DECISION_PREFIX
+from dilu.errors import ConfigError
+from dilu.policy import Policy
+from dilu.reflect.forecast import (
+    Encounter,
+    ego_occupancy,
+    ego_speeds,
+    ego_target_lane,
+    encounters,
+    positions,
+    target_speed,
+)
+from dilu.types import Action, Decision, DecisionPath, DecodeStatus, Scene
+
+__all__ = ["SafetyAssessment", "TeacherDriver"]
+
+_LANE_CHANGES = (Action.LANE_LEFT, Action.LANE_RIGHT)
+_KEEP_ORDER = (Action.FASTER, Action.IDLE, Action.SLOWER)
+
+_VERB = {
+    Action.LANE_LEFT: "change to the left lane",
+    Action.IDLE: "keep my lane and speed",
+    Action.LANE_RIGHT: "change to the right lane",
+    Action.FASTER: "accelerate",
+    Action.SLOWER: "slow down",
+}
+
+
+class SafetyAssessment(BaseModel):
+    """The teacher's answer to "is executing this action in this scene plainly unsafe?".
+
+    Attributes:
+        action: the action judged.
+        lane: the lane the action leads the ego to.
+        safe: ``False`` when the forecast brings the ego within ``min_gap_m`` of a
+            vehicle even if it brakes from the next decision on, when the time to
+            collision falls below the teacher's limit, or when the action is not
+            available.
+        reason: why, in one short clause.
+        min_gap_m: smallest forecast bumper gap (m) to a vehicle sharing a lane with
+            the ego on the way (the target lane, and the lane it leaves during a
+            lane change); ``None`` when no vehicle does.
+        min_ttc_s: smallest forecast time to collision (s) with those vehicles;
+            ``None`` when no gap closes.
+        vehicle_id: the vehicle that sets ``min_gap_m``, if any.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    action: Action
+    lane: int
+    safe: bool
+    reason: str
+    min_gap_m: float | None = None
+    min_ttc_s: float | None = None
+    vehicle_id: int | None = None
+
+
+@dataclass(frozen=True)
+class _Option:
+    """One action as the teacher sees it: plain safety, comfort and, for lane changes, gain."""
+
+    action: Action
+    assessment: SafetyAssessment
+    comfortable: bool
+    prospect_mps: float
+    gain_mps: float = 0.0
+
+
+@dataclass(frozen=True)
+class _Analysis:
+    scene: Scene
+    lane: int
+    leader: Encounter | None
+    options: dict[Action, _Option]
+    keep: Action
+    choice: Action
+
+
+class TeacherDriver(Policy):
+    """A hand-written expert: keeps a safe headway, brakes early, changes lanes when it pays.
+
+    Each decision forecasts every available action ``horizon_s`` seconds ahead
+    (see `dilu.reflect.forecast`): the ego tracks the action's target speed for one
+    decision, then brakes one level a second if it must; other vehicles keep their
+    acceleration briefly, then their speed, and finish the lane changes their
+    headings show.
+
+    Rules, in order:
+
+    1. Keeping the lane: accelerate if the forecast keeps a comfortable gap to
+       whoever will be ahead (``comfort_gap_m`` + ``time_headway_s`` × speed + the
+       distance needed to shed the closing speed at ``comfort_brake_mps2``) over
+       ``comfort_horizon_s``; else keep speed if that does; else slow down.
+    2. Changing lanes (in the spirit of MOBIL): only when the ego is not already
+       changing lanes, the change is plainly safe (no vehicle alongside, the lane
+       left behind and the new lane keep ``min_gap_m``, and the new follower need
+       not brake harder than ``rear_brake_mps2``), and the speed the new lane
+       allows beats the current lane's by ``lane_gain_mps``, after a politeness
+       charge of ``politeness`` × the braking imposed on the new follower.
+    3. Safety first: when the lane-keeping choice is plainly unsafe, a plainly
+       safe lane change or any other plainly safe action replaces it; when nothing
+       is safe, the action with the largest forecast gap.
+
+    Args:
+        time_headway_s: wanted time gap to the vehicle ahead (s).
+        comfort_gap_m: wanted bumper gap at standstill (m), on top of the headway.
+        comfort_brake_mps2: deceleration (m/s²) assumed for shedding a closing speed
+            when sizing the wanted gap.
+        comfort_horizon_s: how far ahead (s) the wanted gap must hold.
+        min_gap_m: a forecast gap below this (m) makes an action plainly unsafe.
+        ttc_unsafe_s: a forecast time to collision below this (s) makes an action
+            plainly unsafe.
+        horizon_s: length of the safety forecast (s).
+        lane_change_s: how long (s) a lane change still occupies the lane it leaves.
+        rear_brake_mps2: the hardest braking (m/s²) a lane change may impose on the
+            new follower (MOBIL's safe deceleration).
+        follower_brake_mps2: braking (m/s²) assumed of a vehicle already behind the
+            ego in its lane.
+        rear_reaction_s: delay (s) before a follower brakes.
+        politeness: MOBIL politeness: the share of the new follower's imposed
+            braking (m/s² over one second, as m/s) charged against a lane change's gain.
+        lane_gain_mps: the least gain in attainable speed (m/s) that justifies a
+            lane change.
+        prospect_horizon_s: how far ahead (s) a lane must allow a speed for that
+            speed to count as attainable there.
+        cruise_speed_mps: the fastest speed the teacher wants; ``None`` for the top
+            speed level.
+        accel_horizon_s: how long (s) other vehicles are assumed to keep their
+            current acceleration.
+        perception_distance: how far ahead and behind (m) vehicles are considered.
+        time_step_s: time step of the forecasts (s).
+
+    Raises:
+        ConfigError: a parameter is out of range.
+    """
+
+    name = "teacher"
+
+    def __init__(
+        self,
+        *,
+        time_headway_s: float = 1.5,
+        comfort_gap_m: float = 8.0,
+        comfort_brake_mps2: float = 3.0,
+        comfort_horizon_s: float = 3.0,
+        min_gap_m: float = 2.0,
+        ttc_unsafe_s: float = 1.0,
+        horizon_s: float = 5.0,
+        lane_change_s: float = 1.0,
+        rear_brake_mps2: float = 2.0,
+        follower_brake_mps2: float = 4.0,
+        rear_reaction_s: float = 0.5,
+        politeness: float = 0.3,
+        lane_gain_mps: float = 2.0,
+        prospect_horizon_s: float = 5.0,
+        cruise_speed_mps: float | None = None,
+        accel_horizon_s: float = 1.0,
+        perception_distance: float = 100.0,
+        time_step_s: float = 0.1,
+    ) -> None:
+        positive = {
+            "comfort_brake_mps2": comfort_brake_mps2,
+            "comfort_horizon_s": comfort_horizon_s,
+            "horizon_s": horizon_s,
+            "rear_brake_mps2": rear_brake_mps2,
+            "follower_brake_mps2": follower_brake_mps2,
+            "prospect_horizon_s": prospect_horizon_s,
+            "perception_distance": perception_distance,
+            "time_step_s": time_step_s,
+        }
+        non_negative = {
+            "time_headway_s": time_headway_s,
+            "comfort_gap_m": comfort_gap_m,
+            "min_gap_m": min_gap_m,
+            "ttc_unsafe_s": ttc_unsafe_s,
+            "lane_change_s": lane_change_s,
+            "rear_reaction_s": rear_reaction_s,
+            "politeness": politeness,
+            "lane_gain_mps": lane_gain_mps,
+            "accel_horizon_s": accel_horizon_s,
+        }
+        for name, value in positive.items():
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f"TeacherDriver {name} must be a positive number, got {value!r}")
+        for name, value in non_negative.items():
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(
+                    f"TeacherDriver {name} must be a number >= 0, got {value!r}"
+                )
+        if cruise_speed_mps is not None and not cruise_speed_mps > 0:
+            raise ConfigError(
+                f"TeacherDriver cruise_speed_mps must be a positive speed or None, "
+                f"got {cruise_speed_mps!r}"
+            )
+        if time_step_s > 1.0:
+            raise ConfigError(
+                f"TeacherDriver time_step_s must be at most 1 s (one decision), got {time_step_s}"
+            )
+        self.time_headway_s = time_headway_s
+        self.comfort_gap_m = comfort_gap_m
+        self.comfort_brake_mps2 = comfort_brake_mps2
+        self.comfort_horizon_s = comfort_horizon_s
+        self.min_gap_m = min_gap_m
+        self.ttc_unsafe_s = ttc_unsafe_s
+        self.horizon_s = horizon_s
+        self.lane_change_s = lane_change_s
+        self.rear_brake_mps2 = rear_brake_mps2
+        self.follower_brake_mps2 = follower_brake_mps2
+        self.rear_reaction_s = rear_reaction_s
+        self.politeness = politeness
+        self.lane_gain_mps = lane_gain_mps
+        self.prospect_horizon_s = prospect_horizon_s
+        self.cruise_speed_mps = cruise_speed_mps
+        self.accel_horizon_s = accel_horizon_s
+        self.perception_distance = perception_distance
+        self.time_step_s = time_step_s
+
+    def __repr__(self) -> str:
+        return (
+            f"TeacherDriver(time_headway_s={self.time_headway_s}, min_gap_m={self.min_gap_m}, "
+            f"rear_brake_mps2={self.rear_brake_mps2}, lane_gain_mps={self.lane_gain_mps})"
+        )
+
+    # ------------------------------------------------------------------ public API
+
+    def decide(self, scene: Scene) -> Decision:
+        """Pick the teacher's action for ``scene``; the reasoning it wrote is the raw text."""
+        started = time.perf_counter()
+        analysis = self._analyse(scene)
+        text = self._write(analysis, analysis.choice)
+        return Decision(
+            action=analysis.choice,
+            status=DecodeStatus.PARSED,
+            path=DecisionPath.RULE,
+            raw_text=text,
+            latency_s=time.perf_counter() - started,
+        )
+
+    def assess(self, scene: Scene, action: Action) -> SafetyAssessment:
+        """Judge whether executing ``action`` in ``scene`` is plainly unsafe.
+
+        "Plainly unsafe" means: even braking one level a second from the next
+        decision on, the forecast brings the ego within ``min_gap_m`` of a vehicle
+        or below ``ttc_unsafe_s`` to collision; for a lane change, also a vehicle
+        alongside or a new follower that would have to brake harder than
+        ``rear_brake_mps2``. An action that is not available is reported unsafe.
+        """
+        action = Action(action)
+        lane, _ = ego_occupancy(scene, action, self.horizon_s, self.lane_change_s)
+        if action not in scene.available_actions:
+            return SafetyAssessment(
+                action=action,
+                lane=lane,
+                safe=False,
+                reason=f"{action.name} is not available here",
+            )
+        return self._assess(scene, action)
+
+    def explain(self, scene: Scene, action: Action) -> str:
+        """Step-by-step reasoning for taking ``action`` in ``scene``, in the DiLu style.
+
+        It says what is ahead in the ego's lane, whether keeping or raising the
+        speed is safe, whether each adjacent lane is safe and worth it, and ends
+        with the line ``Final decision: <id>``. For the teacher's own choice the
+        judgements support the conclusion; for another action they say what the
+        teacher thinks of it.
+        """
+        return self._write(self._analyse(scene), Action(action))
+
+    # ------------------------------------------------------------------ forecasting
+
+    def _times(self, horizon: float) -> np.ndarray:
+        n = max(1, round(horizon / self.time_step_s))
+        return np.linspace(0.0, n * self.time_step_s, n + 1)
+
+    def _encounters(
+        self,
+        scene: Scene,
+        action: Action,
+        horizon: float,
+        *,
+        brake: bool,
+        lanes: set[int] | None = None,
+        first_target: float | None = None,
+    ) -> list[Encounter]:
+        times = self._times(horizon)
+        _, occ = ego_occupancy(scene, action, horizon, self.lane_change_s)
+        target = target_speed(scene, action) if first_target is None else first_target
+        levels = scene.speed_levels
+        v0 = scene.ego.speed * math.cos(scene.ego.heading)
+        hold_v = ego_speeds(v0, target, levels, times, brake_after=None)
+        front_v = ego_speeds(v0, target, levels, times, brake_after=1.0) if brake else hold_v
+        return encounters(
+            scene,
+            occ,
+            positions(scene.ego.x, front_v, times),
+            front_v,
+            positions(scene.ego.x, hold_v, times),
+            hold_v,
+            times,
+            perception_distance=self.perception_distance,
+            accel_horizon=self.accel_horizon_s,
+            rear_reaction_s=self.rear_reaction_s,
+            rear_brake_mps2=self.rear_brake_mps2,
+            follower_brake_mps2=self.follower_brake_mps2,
+            lanes=lanes,
+        )
+
+    def _assess(self, scene: Scene, action: Action) -> SafetyAssessment:
+        lane, _ = ego_occupancy(scene, action, self.horizon_s, self.lane_change_s)
+        found = self._encounters(scene, action, self.horizon_s, brake=True)
+        if not found:
+            return SafetyAssessment(
+                action=action,
+                lane=lane,
+                safe=True,
+                reason=f"no vehicle shares lane {lane} with me within "
+                f"{self.perception_distance:.0f} m",
+            )
+        worst = min(found, key=lambda e: e.min_gap)
+        ttcs = [t for t in (e.min_ttc for e in found) if t is not None]
+        min_ttc = min(ttcs) if ttcs else None
+        reason = ""
+        if worst.min_gap < self.min_gap_m:
+            reason = self._gap_reason(scene, worst)
+        elif min_ttc is not None and min_ttc < self.ttc_unsafe_s:
+            critical = min(
+                (e for e in found if e.min_ttc is not None), key=lambda e: e.min_ttc or 0.0
+            )
+            reason = (
+                f"the time to collision with vehicle {critical.vehicle.id} would drop to "
+                f"{min_ttc:.1f} s"
+            )
+        safe = not reason
+        if safe:
+            reason = (
+                f"the nearest vehicle, {worst.vehicle.id}, stays {max(worst.min_gap, 0):.0f} m away"
+            )
+        return SafetyAssessment(
+            action=action,
+            lane=lane,
+            safe=safe,
+            reason=reason,
+            min_gap_m=worst.min_gap,
+            min_ttc_s=min_ttc,
+            vehicle_id=worst.vehicle.id,
+        )
+
+    def _gap_reason(self, scene: Scene, enc: Encounter) -> str:
+        v = enc.vehicle
+        if enc.gaps[0] < 0:
+            return f"vehicle {v.id} is alongside me in lane {enc.lane}"
+        if enc.ahead:
+            return (
+                f"I would come within {max(enc.min_gap, 0):.0f} m of vehicle {v.id} ahead "
+                f"in lane {enc.lane} even braking"
+            )
+        if enc.lane != scene.ego.lane:
+            return (
+                f"vehicle {v.id} behind in lane {enc.lane} would have to brake harder than "
+                f"{self.rear_brake_mps2:g} m/s²"
+            )
+        return f"vehicle {v.id} behind would come within {max(enc.min_gap, 0):.0f} m"
+
+    def _wanted_gap(self, speed: np.ndarray, closing: np.ndarray) -> np.ndarray:
+        shed = np.maximum(closing, 0.0) ** 2 / (2.0 * self.comfort_brake_mps2)
+        return self.comfort_gap_m + self.time_headway_s * speed + shed
+
+    def _comfortable(
+        self, scene: Scene, action: Action, horizon: float, first_target: float | None = None
+    ) -> bool:
+        """The gap to whoever will be ahead stays comfortable while holding the action's speed."""
+        lane, _ = ego_occupancy(scene, action, horizon, self.lane_change_s)
+        times = self._times(horizon)
+        target = target_speed(scene, action) if first_target is None else first_target
+        v0 = scene.ego.speed * math.cos(scene.ego.heading)
+        speeds = ego_speeds(v0, target, scene.speed_levels, times, brake_after=None)
+        for enc in self._encounters(
+            scene, action, horizon, brake=False, lanes={lane}, first_target=first_target
+        ):
+            if not enc.ahead:
+                continue
+            idx = np.searchsorted(times, enc.times - 1e-9)
+            if np.any(enc.gaps < self._wanted_gap(speeds[idx], enc.closing)):
+                return False
+        return True
+
+    def _cruise(self, scene: Scene) -> float:
+        top = scene.speed_levels[-1] if scene.speed_levels else scene.ego.speed
+        return top if self.cruise_speed_mps is None else min(self.cruise_speed_mps, top)
+
+    def _prospect(self, scene: Scene, action: Action) -> float:
+        """The highest speed level the lane ``action`` leads to allows, comfortably."""
+        cruise = self._cruise(scene)
+        levels = [v for v in scene.speed_levels if v <= cruise + 1e-9] or [scene.ego.speed]
+        for level in sorted(levels, reverse=True):
+            if self._comfortable(scene, action, self.prospect_horizon_s, first_target=level):
+                return level
+        return min(levels) - 1.0
+
+    def _imposed_braking(self, scene: Scene, action: Action) -> float:
+        lane, _ = ego_occupancy(scene, action, self.horizon_s, self.lane_change_s)
+        worst = 0.0
+        for enc in self._encounters(scene, action, self.horizon_s, brake=False, lanes={lane}):
+            if enc.ahead or enc.closing[0] <= 0:
+                continue
+            room = max(float(enc.gaps[0]) - self.min_gap_m, 0.5)
+            worst = max(worst, float(enc.closing[0]) ** 2 / (2.0 * room))
+        return worst
+
+    # ------------------------------------------------------------------ rules
+
+    def _analyse(self, scene: Scene) -> _Analysis:
+        available = [a for a in scene.available_actions if a in Action.__members__.values()]
+        if not available:
+            available = [Action.IDLE]
+        settling = ego_target_lane(scene)
+        options: dict[Action, _Option] = {}
+        keep_prospect = self._prospect(scene, Action.IDLE)
+        for action in available:
+            assessment = self._assess(scene, action)
+            comfortable = self._comfortable(scene, action, self.comfort_horizon_s)
+            if action in _LANE_CHANGES:
+                prospect = self._prospect(scene, action)
+                gain = (
+                    prospect
+                    - keep_prospect
+                    - self.politeness * self._imposed_braking(scene, action)
+                )
+                options[action] = _Option(action, assessment, comfortable, prospect, gain)
+            else:
+                options[action] = _Option(action, assessment, comfortable, keep_prospect)
+        keep = self._keep_choice(options)
+        choice = self._choose(scene, options, keep, settling)
+        leader = self._leader(scene, settling)
+        return _Analysis(scene, settling, leader, options, keep, choice)
+
+    @staticmethod
+    def _keep_choice(options: dict[Action, _Option]) -> Action:
+        for action in _KEEP_ORDER:
+            opt = options.get(action)
+            if opt is not None and opt.comfortable and opt.assessment.safe:
+                return action
+        if Action.SLOWER in options:
+            return Action.SLOWER
+        return Action.IDLE if Action.IDLE in options else next(iter(options))
+
+    def _choose(
+        self, scene: Scene, options: dict[Action, _Option], keep: Action, settling: int
+    ) -> Action:
+        settled = settling == scene.ego.lane and abs(scene.ego.heading) < 0.02
+        changes = [
+            options[a]
+            for a in _LANE_CHANGES
+            if a in options and options[a].assessment.safe and options[a].assessment.lane != settling
+        ]
+        if settled and keep is not Action.FASTER:
+            worth = [o for o in changes if o.gain_mps >= self.lane_gain_mps]
+            if worth:
+                return max(worth, key=lambda o: (o.gain_mps, o.assessment.min_gap_m or math.inf)).action
+        if options[keep].assessment.safe:
+            return keep
+        if changes:
+            return max(changes, key=lambda o: o.assessment.min_gap_m or math.inf).action
+        safe = [o for o in options.values() if o.assessment.safe]
+        if safe:
+            order = {Action.SLOWER: 0, Action.IDLE: 1, Action.FASTER: 2}
+            return min(safe, key=lambda o: order.get(o.action, 3)).action
+
+        def gap(o: _Option) -> float:
+            return o.assessment.min_gap_m if o.assessment.min_gap_m is not None else math.inf
+
+        return max(options.values(), key=gap).action
+
+    def _leader(self, scene: Scene, lane: int) -> Encounter | None:
+        ahead = [
+            e
+            for e in self._encounters(
+                scene, Action.IDLE, self.comfort_horizon_s, brake=False, lanes={lane}
+            )
+            if e.ahead
+        ]
+        return min(ahead, key=lambda e: float(e.gaps[0])) if ahead else None
+
+    # ------------------------------------------------------------------ writing
+
+    def _write(self, analysis: _Analysis, action: Action) -> str:
+        scene = analysis.scene
+        ego = scene.ego
+        lines = [
+            f"I am in lane {ego.lane} of {scene.lanes_count} (0 is the leftmost) "
+            f"at {ego.speed:.1f} m/s."
+        ]
+        if analysis.lane != ego.lane:
+            lines[0] += f" I am still moving into lane {analysis.lane}."
+        lines.append(self._ahead_sentence(analysis))
+        lines.append(self._keep_sentence(analysis))
+        for change in _LANE_CHANGES:
+            sentence = self._change_sentence(analysis, change)
+            if sentence:
+                lines.append(sentence)
+        lines.append(self._conclusion(analysis, action))
+        lines.append(f"{DECISION_PREFIX} {action.value}")
+        return "\n".join(lines)
+
+    def _ahead_sentence(self, analysis: _Analysis) -> str:
+        leader = analysis.leader
+        ego = analysis.scene.ego
+        if leader is None:
+            return f"My lane is clear for {self.perception_distance:.0f} m ahead."
+        v = leader.vehicle
+        where = "in my lane" if v.lane == analysis.lane else f"moving into my lane from lane {v.lane}"
+        text = (
+            f"Vehicle {v.id} is {max(float(leader.gaps[0]), 0):.0f} m ahead {where} "
+            f"at {v.speed:.1f} m/s"
+        )
+        closing = ego.speed - v.speed
+        if closing > 0.1:
+            ttc = max(float(leader.gaps[0]), 0.0) / closing
+            text += f", closing at {closing:.1f} m/s (time to collision {ttc:.1f} s)."
+        else:
+            text += ", not closing."
+        return text
+
+    def _keep_sentence(self, analysis: _Analysis) -> str:
+        opts = analysis.options
+        headway = f"{self.time_headway_s:g} s"
+        faster = opts.get(Action.FASTER)
+        idle = opts.get(Action.IDLE)
+        if faster is not None and faster.comfortable and faster.assessment.safe:
+            return "Accelerating keeps a safe gap."
+        lead = "I am at my top speed" if faster is None else "Accelerating would cut my headway"
+        if idle is not None and idle.comfortable and idle.assessment.safe:
+            if faster is None:
+                return f"{lead}, and keeping it is safe."
+            return f"{lead} below {headway}; keeping my speed is safe."
+        slower = opts.get(Action.SLOWER)
+        if idle is not None and not idle.assessment.safe:
+            tail = f"keeping my speed is unsafe: {idle.assessment.reason}"
+        else:
+            tail = f"keeping my speed would cut my headway below {headway}"
+        if slower is not None and not slower.assessment.safe:
+            return f"{lead}, {tail}; even slowing down is unsafe: {slower.assessment.reason}."
+        return f"{lead}, and {tail}, so I should slow down."
+
+    def _change_sentence(self, analysis: _Analysis, change: Action) -> str:
+        scene = analysis.scene
+        side = "left" if change is Action.LANE_LEFT else "right"
+        target = analysis.lane + (-1 if change is Action.LANE_LEFT else 1)
+        if not 0 <= target < scene.lanes_count:
+            return ""
+        opt = analysis.options.get(change)
+        if opt is None:
+            return f"Changing {side} is not possible now."
+        a = opt.assessment
+        if not a.safe:
+            return f"Changing {side} is unsafe: {a.reason}."
+        if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
+            return f"Changing {side} must wait until my current lane change ends."
+        prospect = min(opt.prospect_mps, self._cruise(scene))
+        here = min(analysis.options[analysis.keep].prospect_mps, self._cruise(scene))
+        if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:
+            return (
+                f"Changing {side} is safe and lane {target} allows {max(prospect, 0):.1f} m/s "
+                f"against {max(here, 0):.1f} m/s here."
+            )
+        return f"Changing {side} is safe but gains too little."
+
+    def _conclusion(self, analysis: _Analysis, action: Action) -> str:
+        opt = analysis.options.get(action)
+        if opt is None:
+            return f"{action.name} is not available, yet I choose it."
+        if not opt.assessment.safe:
+            if action is analysis.choice:
+                return f"Every option is risky; {_VERB[action]} leaves the most room, so I do."
+            return f"So I {_VERB[action]}, although {opt.assessment.reason}."
+        return f"So I {_VERB[action]}."
