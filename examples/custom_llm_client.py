@@ -53,11 +53,10 @@ class ChatFunctionClient(LLMClient):
     ) -> Completion:
         settings = settings or GenerationSettings()
         max_tokens = settings.max_tokens or self._max_tokens
+        # settings.choices, on a re-ask, lists the only valid whole answers (action ids).
+        # A backend that can constrain decoding should enforce it; a plain function cannot,
+        # and the re-ask's own message already asks for one of them.
         payload = [{"role": m.role, "content": m.content} for m in messages]
-        if settings.choices:
-            # A re-ask: the whole answer must be one of these action ids. A backend that
-            # can constrain decoding enforces it; this one passes it on as an instruction.
-            payload.append({"role": "system", "content": "Answer: " + " | ".join(settings.choices)})
         started = time.perf_counter()
         try:
             text = self._chat(payload, max_tokens)
@@ -84,9 +83,6 @@ _ACTION = re.compile(r"^([0-4]) ([A-Z_]+):", re.MULTILINE)
 
 def cautious_rules(messages: list[dict[str, str]], max_tokens: int) -> str:
     """A stand-in for a model: slow down when the car ahead is close, else speed up or keep."""
-    last = messages[-1]["content"]
-    if last.startswith("Answer: "):  # a re-ask lists the only valid answers
-        return last.removeprefix("Answer: ").split(" | ")[0]
     question = next(m["content"] for m in reversed(messages) if m["role"] == "user")
     available = {name: int(i) for i, name in _ACTION.findall(question)}
     ego = _EGO_SPEED.search(question)
@@ -105,8 +101,9 @@ def cautious_rules(messages: list[dict[str, str]], max_tokens: int) -> str:
         else:
             reason, wanted = f"The car ahead is {gap:.0f} m away; I keep my speed.", "IDLE"
     action = available.get(wanted, available.get("IDLE", 1))
-    words = f"{reason}\nFinal decision: {action}".split(" ")
-    return " ".join(words[:max_tokens])
+    answer = f"{reason}\nFinal decision: {action}"
+    words = answer.split()
+    return answer if len(words) <= max_tokens else " ".join(words[:max_tokens])
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ import errno
 import json
 import os
 import random
+import shutil
 import signal
 import subprocess
 import sys
@@ -137,14 +138,9 @@ def test_kill_at_random_times_during_repeated_saves(tmp_path):
             proc.stderr.close()
         after = _contents(path)
         assert after in (a, b, smaller)
-        # Put state A back for the next round.
-        store = FaissMemoryStore.open(path, HashingEmbedder(64))
-        store.clear()
-        store.add(FaissMemoryStore.__new__(FaissMemoryStore).__class__ and [])
-        from dilu.types import Experience
-
-        store.add([Experience.model_validate(x) for x in a])
-        store.save()
+        # Start the next round from state A again.
+        shutil.rmtree(path)
+        assert _state_a(path) == a
 
 
 @pytest.mark.parametrize("stage", SAVE_STAGES[: SAVE_STAGES.index("manifest-switched")])
@@ -195,6 +191,8 @@ def test_truncated_or_missing_files_are_reported(tmp_path):
     (data / "experiences.jsonl").write_bytes(lines[: len(lines) // 2])
     with pytest.raises(MemoryCorruptError, match="has .* bytes, the manifest says"):
         FaissMemoryStore.open(path, HashingEmbedder(64), verify=False)
+    (data / "experiences.jsonl").write_bytes(lines)
+    assert len(FaissMemoryStore.open(path, HashingEmbedder(64))) == 10
     (data / "catalog.json").unlink()
     with pytest.raises(MemoryCorruptError, match="catalog.json is missing"):
         FaissMemoryStore.open(path, HashingEmbedder(64))

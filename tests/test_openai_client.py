@@ -195,14 +195,18 @@ def test_grammar_escapes_quotes_backslashes_and_newlines() -> None:
     assert grammar == r'root ::= "say \"hi\"" | "a\\b" | "x\ny"'
 
 
-def test_json_schema_and_extra_body(server: FakeOpenAIServer) -> None:
+def test_json_schema_per_schema_mode_and_extra_body(server: FakeOpenAIServer) -> None:
     schema = {"type": "object", "properties": {"action": {"type": "integer"}}}
-    client = make_client(server, extra_body={"top_p": 0.5, "seed": 7})
-    client.complete(MESSAGES, GenerationSettings(json_schema=schema))
-    body = server.chat_requests[0].body
-    assert body["response_format"]["type"] == "json_schema"
-    assert body["response_format"]["json_schema"]["schema"] == schema
-    assert (body["top_p"], body["seed"]) == (0.5, 7)
+    settings = GenerationSettings(json_schema=schema)
+    make_client(server, extra_body={"top_p": 0.5, "seed": 7}).complete(MESSAGES, settings)
+    make_client(server, schema_mode="json_object").complete(MESSAGES, settings)
+    make_client(server, schema_mode="none").complete(MESSAGES, settings)
+    openai_style, llama_cpp_style, unsent = (r.body for r in server.chat_requests)
+    assert openai_style["response_format"]["type"] == "json_schema"
+    assert openai_style["response_format"]["json_schema"]["schema"] == schema
+    assert (openai_style["top_p"], openai_style["seed"]) == (0.5, 7)
+    assert llama_cpp_style["response_format"] == {"type": "json_object", "schema": schema}
+    assert "response_format" not in unsent
 
 
 def test_list_models_and_wait_until_ready(server: FakeOpenAIServer) -> None:
@@ -462,6 +466,7 @@ def test_async_retries_errors_and_event_loop_reuse(server: FakeOpenAIServer) -> 
         {"max_retries": -1},
         {"temperature": -0.5},
         {"choice_mode": "regex"},
+        {"schema_mode": "xml"},
     ],
 )
 def test_bad_arguments_raise_config_error(kwargs: dict[str, Any]) -> None:

@@ -37,7 +37,7 @@ from dilu.trajectories.synthetic import (
     synthetic_rows,
     write_synthetic_recording,
 )
-from dilu.types import Action, ExperienceKind, Scene, ScenarioText, VehicleState
+from dilu.types import Action, ExperienceKind, ScenarioText, Scene, VehicleState
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,7 +50,9 @@ class EchoExplainer(ObservedDecisionExplainer):
 
     def explain(self, scene: Scene, scenario: ScenarioText, action: Action) -> Explanation:
         self.calls.append((scene, action))
-        return Explanation(f"The driver chose {action.name}.\nFinal decision: {action.value}", "echo")
+        return Explanation(
+            f"The driver chose {action.name}.\nFinal decision: {action.value}", "echo"
+        )
 
 
 @pytest.fixture(scope="module")
@@ -100,7 +102,9 @@ def test_inferred_actions_match_the_scripted_answers(
 
 def test_answers_file_matches_expected_actions(recording_dir: Path) -> None:
     with (recording_dir / "01_answers.csv").open(newline="") as fh:
-        answers = {(int(r["track"]), int(r["frame"])): Action[r["action"]] for r in csv.DictReader(fh)}
+        answers = {
+            (int(r["track"]), int(r["frame"])): Action[r["action"]] for r in csv.DictReader(fh)
+        }
     assert answers == expected_actions()
 
 
@@ -149,7 +153,10 @@ def _scenes(folder: Path, tracks: tuple[int, ...]) -> list[tuple[Scene, Action, 
     importer = TrajectoryImporter(ImportOptions(tracks=tracks), explainer=explainer)
     experiences = list(importer.experiences(find_recordings(folder)))
     assert len(experiences) == len(explainer.calls)
-    return [(c[0], c[1], e.provenance.frame or 0) for c, e in zip(explainer.calls, experiences)]
+    return [
+        (c[0], c[1], e.provenance.frame or 0)
+        for c, e in zip(explainer.calls, experiences, strict=True)
+    ]
 
 
 def test_scene_shows_the_leader_in_lane_and_drops_the_other_carriageway(
@@ -198,7 +205,7 @@ def test_frames_are_the_same_whatever_the_file_order(
     by_track = list(a.frames(wanted, frame_sorted=False, max_frames=2))
     by_frame = list(b.frames(wanted, frame_sorted=True))
     assert [f for f, _ in by_track] == [f for f, _ in by_frame] == wanted
-    for (_, rows_a), (_, rows_b) in zip(by_track, by_frame):
+    for (_, rows_a), (_, rows_b) in zip(by_track, by_frame, strict=True):
         assert sorted(rows_a) == sorted(rows_b)
 
 
@@ -346,18 +353,18 @@ def test_missing_column_names_it_and_the_fix(tmp_path: Path, recording_dir: Path
 
 
 @pytest.mark.parametrize(
-    ("edit", "message"),
+    ("edit", "message", "line"),
     [
-        ("repeat", "repeats frame"),
-        ("gap", "jumps from frame"),
-        ("backwards", "increasing frame order"),
-        ("text", "must be a number"),
-        ("fraction", "must be integers"),
-        ("short", "truncated"),
+        ("repeat", "repeats frame 10", 12),
+        ("gap", "jumps from frame 10 to frame 12", 12),
+        ("backwards", "has frame 5 after frame 50", 52),
+        ("text", "'xVelocity' must be a number, got 'fast'", 12),
+        ("fraction", "must be integers", 12),
+        ("short", "truncated", 12),
     ],
 )
 def test_inconsistent_rows_are_reported_with_their_line(
-    edit: str, message: str, tmp_path: Path, recording_dir: Path
+    edit: str, message: str, line: int, tmp_path: Path, recording_dir: Path
 ) -> None:
     header, rows = _tracks_rows(recording_dir / "01_tracks.csv")
     rows = rows[:50]  # track 1, frames 1-50
@@ -376,7 +383,7 @@ def test_inconsistent_rows_are_reported_with_their_line(
     path = _write_csv(tmp_path / "bad_tracks.csv", header, rows)
     with pytest.raises(ConfigError, match=message) as info:
         TracksIndex.scan(TracksFile(path), 25)
-    assert "line 1" in str(info.value)
+    assert f"line {line}:" in str(info.value)
 
 
 def test_recording_meta_errors(tmp_path: Path, recording_dir: Path) -> None:
@@ -457,7 +464,9 @@ def test_cli_imports_the_generated_dataset(
     monkeypatch.setattr(cli, "TrajectoryImporter", EchoImporter)
     out = tmp_path / "memory"
     argv = ["import-trajectories", str(recording_dir), "--format", "tracks-csv", "--out", str(out)]
-    args = _parser().parse_args([*argv, "--limit", "8", "--embedder", "hashing", "--dataset", "syn"])
+    args = _parser().parse_args(
+        [*argv, "--limit", "8", "--embedder", "hashing", "--dataset", "syn"]
+    )
     assert args.func(args) == 0
     captured = capsys.readouterr()
     assert "experiences made" in captured.out and "0 -> 8 experiences" in captured.out
@@ -473,8 +482,14 @@ def test_cli_imports_the_generated_dataset(
 
 def test_cli_rejects_half_given_recording_options(recording_dir: Path, tmp_path: Path) -> None:
     args = _parser().parse_args(
-        ["import-trajectories", str(recording_dir / "01_tracks.csv"), "--out", str(tmp_path / "m"),
-         "--frame-rate", "25"]
+        [
+            "import-trajectories",
+            str(recording_dir / "01_tracks.csv"),
+            "--out",
+            str(tmp_path / "m"),
+            "--frame-rate",
+            "25",
+        ]
     )
     with pytest.raises(ConfigError, match="go together"):
         args.func(args)
@@ -482,7 +497,13 @@ def test_cli_rejects_half_given_recording_options(recording_dir: Path, tmp_path:
 
 def test_script_writes_the_dataset(tmp_path: Path) -> None:
     result = subprocess.run(
-        [sys.executable, str(ROOT / "scripts" / "make_synthetic_tracks.py"), str(tmp_path), "--sort", "frame"],
+        [
+            sys.executable,
+            str(ROOT / "scripts" / "make_synthetic_tracks.py"),
+            str(tmp_path),
+            "--sort",
+            "frame",
+        ],
         capture_output=True,
         text=True,
         check=True,

@@ -8,6 +8,7 @@ None of them holds a simulator object.
 from __future__ import annotations
 
 import enum
+import html
 import uuid
 from collections.abc import Sequence
 from datetime import datetime, timezone
@@ -421,15 +422,49 @@ class EpisodeResult(_Record):
         return [s.decision.action for s in self.steps]
 
     def _repr_html_(self) -> str:
-        rows = "".join(
-            f"<tr><td>{s.step}</td><td>{s.decision.action.name}</td>"
-            f"<td>{s.decision.status.value}</td><td>{s.scene.ego.speed:.1f}</td>"
-            f"<td>{s.scene.ego.lane}</td><td>{'yes' if s.crashed else ''}</td></tr>"
-            for s in self.steps
+        # A notebook shows this table for a bare ``result``: one row per decision, the
+        # reasoning cut to one line (hover for the whole text), every value escaped.
+        def cell(value: object, title: str | None = None, right: bool = False) -> str:
+            style = ' style="text-align:right"' if right else ""
+            tip = f' title="{html.escape(title)}"' if title else ""
+            return f"<td{style}{tip}>{html.escape(str(value))}</td>"
+
+        rows = []
+        for s in self.steps:
+            d = s.decision
+            text = " ".join(d.raw_text.split())
+            excerpt = text if len(text) <= 80 else text[:79] + "…"
+            rows.append(
+                "<tr>"
+                + cell(s.step, right=True)
+                + cell(d.action.name)
+                + cell(d.status.value + (" (vetoed)" if d.vetoed else ""))
+                + cell(f"{s.scene.ego.speed:.1f}", right=True)
+                + cell(s.scene.ego.lane, right=True)
+                + cell(f"{d.latency_s:.2f}", right=True)
+                + cell("yes" if s.crashed else "")
+                + cell(excerpt, title=d.raw_text or None)
+                + "</tr>"
+            )
+        header = "".join(
+            f"<th>{h}</th>"
+            for h in (
+                "step",
+                "action",
+                "decode",
+                "speed (m/s)",
+                "lane",
+                "latency (s)",
+                "crash",
+                "reasoning",
+            )
         )
+        summary = html.escape(
+            f"seed={self.seed} · setting={self.setting} · outcome={self.outcome.value} · "
+            f"success_steps={self.success_steps} · {self.wall_seconds:.1f} s"
+        )
+        error = f"<p>error: {html.escape(self.error)}</p>" if self.error else ""
         return (
-            f"<p><b>Episode</b> seed={self.seed} setting={self.setting} "
-            f"outcome={self.outcome.value} success_steps={self.success_steps}</p>"
-            "<table><tr><th>step</th><th>action</th><th>decode</th><th>speed (m/s)</th>"
-            f"<th>lane</th><th>crash</th></tr>{rows}</table>"
+            f"<p><b>Episode</b> {summary}</p>{error}"
+            f"<table><thead><tr>{header}</tr></thead><tbody>{''.join(rows)}</tbody></table>"
         )

@@ -157,13 +157,17 @@ class EpisodeRecord(_Model):
         result: EpisodeResult,
         *,
         agent: AgentInfo,
+        setting: str | None = None,
         env_id: str,
         seed: int,
         max_steps: int | None,
         task_fingerprint: str,
         detail: Detail = "compact",
     ) -> EpisodeRecord:
-        """Summarise one episode into a record, keeping as much of it as ``detail`` says."""
+        """Summarise one episode into a record, keeping as much of it as ``detail`` says.
+
+        ``setting`` names the setting (default: the name the environment recorded).
+        """
         steps = result.steps
         kept: EpisodeResult | None
         if detail == "summary":
@@ -176,7 +180,7 @@ class EpisodeRecord(_Model):
             kept = result
         return cls(
             agent=agent,
-            setting=result.setting,
+            setting=setting if setting is not None else result.setting,
             env_id=env_id,
             seed=seed,
             max_steps=max_steps,

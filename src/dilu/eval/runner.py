@@ -111,6 +111,7 @@ def run_task(task: EpisodeTask) -> EpisodeRecord:
     record = EpisodeRecord.from_episode(
         result,
         agent=task.info,
+        setting=task.setting.name,
         env_id=task.setting.env_id,
         seed=task.seed,
         max_steps=task.max_steps,

@@ -39,7 +39,7 @@ from dilu.errors import (
 from dilu.llm.base import LLMClient
 from dilu.types import Completion, GenerationSettings, Message
 
-__all__ = ["ChoiceMode", "OpenAICompatibleClient", "gbnf_choice_grammar"]
+__all__ = ["ChoiceMode", "OpenAICompatibleClient", "SchemaMode", "gbnf_choice_grammar"]
 
 _log = logging.getLogger(__name__)
 
@@ -52,6 +52,17 @@ ChoiceMode = Literal["none", "guided_choice", "grammar"]
 """
 
 _CHOICE_MODES: tuple[str, ...] = ("none", "guided_choice", "grammar")
+
+SchemaMode = Literal["json_schema", "json_object", "none"]
+"""How `GenerationSettings.json_schema` reaches the server.
+
+``"json_schema"``: OpenAI's ``response_format={"type": "json_schema", ...}`` (OpenAI,
+vLLM, llama.cpp's C++ server). ``"json_object"``:
+``response_format={"type": "json_object", "schema": ...}``, the only form
+llama-cpp-python's server accepts. ``"none"``: not sent.
+"""
+
+_SCHEMA_MODES: tuple[str, ...] = ("json_schema", "json_object", "none")
 
 # Malformed bodies are usually a proxy or server bug that repeats, so they are retried
 # once only (within max_retries), while timeouts, 429 and 5xx use the whole budget.
@@ -131,6 +142,7 @@ class OpenAICompatibleClient(LLMClient):
         backoff_base: first backoff ceiling (s); it doubles with each retry.
         backoff_max: largest wait between attempts (s), Retry-After included.
         choice_mode: how `GenerationSettings.choices` is sent (see `ChoiceMode`).
+        schema_mode: how `GenerationSettings.json_schema` is sent (see `SchemaMode`).
         extra_body: fields merged into every request body last, e.g. ``{"top_p": 0.9}``.
         transport: httpx transport for the sync client (tests, proxies).
         async_transport: httpx transport for the async client.
@@ -153,6 +165,7 @@ class OpenAICompatibleClient(LLMClient):
         backoff_base: float = 0.5,
         backoff_max: float = 20.0,
         choice_mode: ChoiceMode = "none",
+        schema_mode: SchemaMode = "json_schema",
         extra_body: Mapping[str, Any] | None = None,
         transport: httpx.BaseTransport | None = None,
         async_transport: httpx.AsyncBaseTransport | None = None,
@@ -173,6 +186,8 @@ class OpenAICompatibleClient(LLMClient):
             raise ConfigError(f"max_retries must be 0 or more, got {max_retries}")
         if choice_mode not in _CHOICE_MODES:
             raise ConfigError(f"choice_mode must be one of {_CHOICE_MODES}, got {choice_mode!r}")
+        if schema_mode not in _SCHEMA_MODES:
+            raise ConfigError(f"schema_mode must be one of {_SCHEMA_MODES}, got {schema_mode!r}")
 
         self._base_url = base_url.rstrip("/")
         self._display_url = _without_userinfo(self._base_url)
@@ -190,6 +205,7 @@ class OpenAICompatibleClient(LLMClient):
         self._backoff_base = backoff_base
         self._backoff_max = backoff_max
         self._choice_mode: ChoiceMode = choice_mode
+        self._schema_mode: SchemaMode = schema_mode
         self._extra_body = dict(extra_body or {})
         self._headers = {"Accept": "application/json"}
         if self._api_key:
@@ -417,11 +433,13 @@ class OpenAICompatibleClient(LLMClient):
                 body["guided_choice"] = list(s.choices)
             elif self._choice_mode == "grammar":
                 body["grammar"] = gbnf_choice_grammar(s.choices)
-        if s.json_schema is not None:
+        if s.json_schema is not None and self._schema_mode == "json_schema":
             body["response_format"] = {
                 "type": "json_schema",
                 "json_schema": {"name": "answer", "schema": s.json_schema, "strict": True},
             }
+        elif s.json_schema is not None and self._schema_mode == "json_object":
+            body["response_format"] = {"type": "json_object", "schema": s.json_schema}
         body.update(self._extra_body)
         return body
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable
+from datetime import datetime, timedelta, timezone
 
 from dilu.config import PROTOCOL_SPEED_LEVELS
 from dilu.describe.highway import HighwayDescriptor, actions_text
@@ -26,6 +27,9 @@ from dilu.types import (
 )
 
 __all__ = ["MemoryContractError", "check_memory_store", "sample_experiences"]
+
+
+_EPOCH = datetime(2024, 1, 1, tzinfo=timezone.utc)
 
 
 class MemoryContractError(AssertionError):
@@ -68,8 +72,9 @@ def _scene(rng: random.Random, lanes: int) -> Scene:
 def sample_experiences(n: int, seed: int = 0) -> list[Experience]:
     """Make ``n`` varied, distinct experiences with scenes and text keys, reproducibly.
 
-    They are made-up scenes (not simulator output) with arbitrary decisions: good
-    for exercising a store, not for teaching an agent.
+    The same ``n`` and ``seed`` always give equal experiences (ids and timestamps
+    included). They are made-up scenes (not simulator output) with arbitrary
+    decisions: good for exercising a store, not for teaching an agent.
     """
     rng = random.Random(seed)
     descriptor = HighwayDescriptor()
@@ -84,6 +89,7 @@ def sample_experiences(n: int, seed: int = 0) -> list[Experience]:
         action = rng.choice(scene.available_actions)
         out.append(
             Experience(
+                id=f"sample-{seed}-{len(out)}",
                 key=text.key,
                 scenario=text.description,
                 actions=actions_text(scene.available_actions),
@@ -91,7 +97,13 @@ def sample_experiences(n: int, seed: int = 0) -> list[Experience]:
                 action=action,
                 kind=rng.choice(list(ExperienceKind)),
                 scene=scene,
-                provenance=Provenance(source="teacher", seed=seed, frame=len(out), note="sample"),
+                provenance=Provenance(
+                    source="teacher",
+                    created_at=_EPOCH + timedelta(seconds=len(out)),
+                    seed=seed,
+                    frame=len(out),
+                    note="sample",
+                ),
             )
         )
     return out

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, NamedTuple
 from dilu.decode import DECISION_PREFIX, FinalLineDecoder
 from dilu.errors import ConfigError, LLMResponseError
 from dilu.llm.base import LLMClient
-from dilu.types import Action, GenerationSettings, Message, Scene, ScenarioText
+from dilu.types import Action, GenerationSettings, Message, ScenarioText, Scene
 
 if TYPE_CHECKING:
     from dilu.reflect.teacher import TeacherDriver
@@ -136,7 +136,8 @@ class LLMExplainer(ObservedDecisionExplainer):
         if decided is None and DECISION_PREFIX.lower() not in text.lower() and text:
             return Explanation(f"{text}\n{DECISION_PREFIX} {action.value}", self.llm.model_name)
         why = (
-            f"the answer decides on {decided.name}" if decided is not None
+            f"the answer decides on {decided.name}"
+            if decided is not None
             else "the answer's decision line names no action"
         )
         if self.fallback is None:

@@ -290,7 +290,7 @@ class TrajectoryImporter:
                 self.report.skipped_tracks += 1
                 continue
             states = [way.vehicle(row) for row in summary.samples]
-            for step, (now, later) in enumerate(zip(states, states[1:])):
+            for step, (now, later) in enumerate(zip(states, states[1:], strict=False)):
                 if margin and not margin <= now.x <= way.length - margin:
                     continue
                 action = infer_action(now, later, self.options.thresholds)

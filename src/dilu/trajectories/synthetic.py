@@ -1,4 +1,4 @@
-"""A small synthetic highD-style recording whose drivers follow scripted plans, so the answers are known.
+"""A small synthetic highD-style recording whose drivers follow scripts, so the answers are known.
 
 Every vehicle has one manoeuvre per second (keep, faster, slower, a gentle speed drift,
 or a lane change), so the meta-action each second should be labelled with is known from
@@ -96,7 +96,9 @@ def synthetic_vehicles() -> list[SyntheticVehicle]:
         SyntheticVehicle(
             2, 1, 2, 1, 60.0, 27.0, _plan("keep keep keep left keep faster faster", keep)
         ),
-        SyntheticVehicle(3, 1, 1, 1, 230.0, 30.0, _plan("keep keep slower slower keep creep", keep)),
+        SyntheticVehicle(
+            3, 1, 1, 1, 230.0, 30.0, _plan("keep keep slower slower keep creep", keep)
+        ),
         SyntheticVehicle(4, 1, 1, 1, 170.0, 30.0, _plan("keep keep keep slower slower keep", keep)),
         SyntheticVehicle(
             5, 1, 0, 1, 100.0, 34.0, _plan("keep keep keep right keep slower ease keep", keep)
@@ -104,7 +106,9 @@ def synthetic_vehicles() -> list[SyntheticVehicle]:
         SyntheticVehicle(6, 1, 0, 151, 0.0, 33.0, _plan("keep keep keep slower keep", keep)),
         # Upper carriageway (-x), mirrored in the file.
         SyntheticVehicle(7, -1, 1, 1, 50.0, 28.0, _plan("keep keep left keep keep faster", keep)),
-        SyntheticVehicle(8, -1, 0, 1, 200.0, 33.0, _plan("keep keep keep keep right keep slower", keep)),
+        SyntheticVehicle(
+            8, -1, 0, 1, 200.0, 33.0, _plan("keep keep keep keep right keep slower", keep)
+        ),
         SyntheticVehicle(9, -1, 2, 1, 120.0, 25.0, _plan("keep faster keep creep slower", keep)),
         SyntheticVehicle(10, -1, 2, 1, 260.0, 23.0, _plan(keep), 12.0, 2.5, "Truck"),
         SyntheticVehicle(11, -1, 1, 101, 0.0, 29.0, _plan("keep ease keep right keep", keep)),
@@ -125,8 +129,10 @@ def _check_plan(v: SyntheticVehicle) -> None:
     changes = [i for i, m in enumerate(v.plan) if m in ("left", "right")]
     for m in v.plan:
         if m not in MANOEUVRES:
-            raise ConfigError(f"vehicle {v.id}: unknown manoeuvre {m!r}; use one of {list(MANOEUVRES)}")
-    for a, b in zip(changes, changes[1:]):
+            raise ConfigError(
+                f"vehicle {v.id}: unknown manoeuvre {m!r}; use one of {list(MANOEUVRES)}"
+            )
+    for a, b in zip(changes, changes[1:], strict=False):
         if b - a < 3:
             raise ConfigError(f"vehicle {v.id}: lane changes at seconds {a} and {b} overlap")
     if changes and changes[-1] + 2 > len(v.plan):
@@ -335,18 +341,45 @@ def write_synthetic_recording(
     with files.tracks_meta.open("w", newline="", encoding="utf-8") as fh:
         writer = csv.writer(fh)
         writer.writerow(
-            ("id", "width", "height", "initialFrame", "finalFrame", "numFrames", "class", "drivingDirection")
+            (
+                "id",
+                "width",
+                "height",
+                "initialFrame",
+                "finalFrame",
+                "numFrames",
+                "class",
+                "drivingDirection",
+            )
         )
         for v in vehicles:
             first, final = spans[v.id]
             writer.writerow(
-                (v.id, v.length, v.width, first, final, final - first + 1, v.kind, 2 if v.direction == 1 else 1)
+                (
+                    v.id,
+                    v.length,
+                    v.width,
+                    first,
+                    final,
+                    final - first + 1,
+                    v.kind,
+                    2 if v.direction == 1 else 1,
+                )
             )
     last_frame = max(span[1] for span in spans.values())
     with files.recording_meta.open("w", newline="", encoding="utf-8") as fh:
         writer = csv.writer(fh)
         writer.writerow(
-            ("id", "frameRate", "locationId", "speedLimit", "duration", "numVehicles", "upperLaneMarkings", "lowerLaneMarkings")
+            (
+                "id",
+                "frameRate",
+                "locationId",
+                "speedLimit",
+                "duration",
+                "numVehicles",
+                "upperLaneMarkings",
+                "lowerLaneMarkings",
+            )
         )
         writer.writerow(
             (

@@ -1,4 +1,4 @@
-"""The tracks-table layout (one row per vehicle per frame, as in highD) and a streaming reader for it.
+"""The tracks-table layout (one row per vehicle per frame, as in highD) and its streaming reader.
 
 The reader never holds the whole table: it parses the CSV in chunks of rows, checks
 each track's frames on the way, and keeps only what its caller asks for.
@@ -82,7 +82,7 @@ class RecordingMeta(BaseModel):
             raise ValueError("a carriageway needs at least two markings (one lane), or none")
         if any(not math.isfinite(m) for m in v):
             raise ValueError("lane markings must be finite numbers (m)")
-        if any(b <= a for a, b in zip(v, v[1:])):
+        if any(b <= a for a, b in zip(v, v[1:], strict=False)):
             raise ValueError(f"lane markings must be strictly ascending, got {list(v)}")
         return v
 
@@ -126,12 +126,14 @@ def read_recording_meta(path: str | Path) -> RecordingMeta:
             header = reader.fieldnames or []
     except OSError as exc:
         raise ConfigError(f"cannot read recording meta {path}: {exc}") from exc
-    missing = [c for c in ("frameRate", "upperLaneMarkings", "lowerLaneMarkings") if c not in header]
+    missing = [
+        c for c in ("frameRate", "upperLaneMarkings", "lowerLaneMarkings") if c not in header
+    ]
     if missing:
         raise ConfigError(
             f"{path} lacks the column(s) {missing}; a recording meta file needs "
             "frameRate, upperLaneMarkings and lowerLaneMarkings (give the values with "
-            "--frame-rate/--upper-markings/--lower-markings instead if your dataset has no such file)"
+            "--frame-rate/--upper-markings/--lower-markings if your dataset has no such file)"
         )
     if row is None:
         raise ConfigError(f"{path} has a header but no row")
@@ -321,13 +323,19 @@ class TracksFile:
             try:
                 values = [float(fields[i]) for i in idx]
             except ValueError:
-                bad = next(n for n, i in zip(REQUIRED_COLUMNS, idx) if not _is_number(fields[i]))
+                bad = next(
+                    n
+                    for n, i in zip(REQUIRED_COLUMNS, idx, strict=True)
+                    if not _is_number(fields[i])
+                )
                 raise ConfigError(
                     f"{self.path}, line {line_no}: column {self.columns[bad]!r} must be a "
                     f"number, got {fields[idx[REQUIRED_COLUMNS.index(bad)]]!r}"
                 ) from None
             if not all(math.isfinite(v) for v in values):
-                bad = next(n for n, v in zip(REQUIRED_COLUMNS, values) if not math.isfinite(v))
+                bad = next(
+                    n for n, v in zip(REQUIRED_COLUMNS, values, strict=True) if not math.isfinite(v)
+                )
                 raise ConfigError(
                     f"{self.path}, line {line_no}: column {self.columns[bad]!r} is not finite"
                 )

@@ -1,0 +1,155 @@
+from __future__ import annotations
+
+import json
+import pickle
+from pathlib import Path
+
+import pytest
+
+from dilu.config import PROTOCOL_SEEDS, SETTINGS
+from dilu.errors import ConfigError
+from dilu.eval.config import (
+    AgentSpec,
+    EmbeddedLLMSpec,
+    ScriptedLLMSpec,
+    baseline_specs,
+    load_config,
+    parse_config,
+)
+from dilu.policy import ConstantPolicy
+from dilu.types import Action, ExperienceKind
+
+CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+SCRIPTED = {"kind": "scripted", "replies": ["Final decision: 1"]}
+
+
+@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def test_shipped_configs_parse(path: Path) -> None:
+    config = load_config(path)
+    specs, _ = config.agent_specs()
+    assert specs, "every shipped config evaluates something"
+    assert len({s.name for s in specs}) == len(specs)
+
+
+def test_memory_shots_config_is_the_papers_grid() -> None:
+    config = load_config(CONFIGS / "memory_shots.toml")
+    grid = {(a.memory_size, a.shots) for a in config.agents}
+    assert (0, 0) in grid
+    assert {(m, k) for m in (5, 20, 40) for k in (1, 3, 5)} <= grid
+    assert len(config.agents) == 10
+    assert config.seeds == list(PROTOCOL_SEEDS)
+    assert [a.info().memory_size for a in config.agents][:2] == [0, 5]
+
+
+def test_defaults_are_the_protocol() -> None:
+    config = parse_config({"name": "x", "baselines": ["idle"]})
+    assert config.seeds == list(PROTOCOL_SEEDS)
+    assert [s.name for s in config.resolved_settings()] == list(SETTINGS)
+    assert all(s.env_id == "highway-v0" for s in config.resolved_settings())
+    fast = parse_config({"name": "x", "baselines": ["idle"], "env_id": "highway-fast-v0"})
+    assert {s.env_id for s in fast.resolved_settings()} == {"highway-fast-v0"}
+
+
+def test_settings_may_be_tables() -> None:
+    config = parse_config(
+        {"name": "x", "baselines": ["idle"],
+         "settings": ["lane-4-density-2", {"name": "short", "lanes": 3, "duration": 5}]}
+    )
+    short = config.resolved_settings()[1]
+    assert (short.name, short.lanes, short.decisions) == ("short", 3, 5)
+
+
+def test_scripted_models_need_explicit_permission() -> None:
+    data = {"name": "x", "agents": [{"name": "s", "kind": "dilu", "llm": SCRIPTED}]}
+    with pytest.raises(ConfigError, match="allow_scripted = true"):
+        parse_config(data)
+    assert parse_config({**data, "allow_scripted": True}).agents[0].llm == ScriptedLLMSpec(
+        replies=["Final decision: 1"]
+    )
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ({"name": "x", "seeds": []}, "seeds is empty"),
+        ({"name": "x", "seeds": [1, 1]}, "seeds repeat"),
+        ({"name": "x", "settings": ["highway"]}, "unknown setting 'highway'"),
+        ({"name": "x", "settings": ["lane-4-density-2"] * 2}, "settings repeat"),
+        ({"name": "x", "agents": [{"name": "a", "kind": "robot"}]}, "agents.0"),
+        ({"name": "x", "agents": [{"name": "a", "kind": "dilu", "shots": -1}]}, "agents.0.shots"),
+        ({"name": "x", "agents": [{"name": "a", "kind": "idle", "memory": "m"}]}, "takes no memory"),
+        ({"name": "x", "agents": [{"name": "a", "kind": "rl"}]}, "needs model_path"),
+        ({"name": "x", "agents": [{"name": "a", "kind": "dilu", "memory_size": 5}]}, "needs a memory"),
+        ({"name": "x", "agents": [{"name": "teacher", "kind": "teacher"}]}, "names repeat"),
+        ({"name": "x", "baselines": []}, "nothing to evaluate"),
+        ({"name": "x", "colour": "red"}, "colour"),
+        ({"name": "x", "runner": {"kind": "gpu"}}, "runner.kind"),
+    ],
+)
+def test_invalid_configs_say_what_is_wrong(data: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        parse_config(data, source="test.toml")
+
+
+def test_load_config_reads_toml_and_json(tmp_path: Path) -> None:
+    (tmp_path / "a.toml").write_text('name = "a"\nbaselines = ["idle"]\nseeds = [1, 2]\n')
+    (tmp_path / "b.json").write_text(json.dumps({"name": "b", "baselines": ["teacher"]}))
+    (tmp_path / "c.yaml").write_text("name: c\n")
+    (tmp_path / "d.toml").write_text("name = \n")
+    assert load_config(tmp_path / "a.toml").seeds == [1, 2]
+    assert load_config(tmp_path / "b.json").baselines == ["teacher"]
+    with pytest.raises(ConfigError, match=r"\.toml or \.json"):
+        load_config(tmp_path / "c.yaml")
+    with pytest.raises(ConfigError, match="could not read"):
+        load_config(tmp_path / "d.toml")
+    with pytest.raises(ConfigError, match="does not exist"):
+        load_config(tmp_path / "missing.toml")
+
+
+def test_rl_baseline_appears_only_with_its_model(tmp_path: Path) -> None:
+    specs, notes = baseline_specs(["idle", "teacher", "rl"], tmp_path / "none.zip")
+    assert [s.name for s in specs] == ["always-idle", "teacher"]
+    assert len(notes) == 1 and "RL baseline is left out" in notes[0]
+    model = tmp_path / "rl.zip"
+    model.write_bytes(b"zip")
+    specs, notes = baseline_specs(["rl"], model)
+    assert [s.kind for s in specs] == ["rl"] and notes == []
+
+
+def test_agent_spec_builds_fresh_agents_and_pickles() -> None:
+    idle = AgentSpec(name="idle", kind="idle")
+    one, two = idle(), idle.build()
+    assert isinstance(one, ConstantPolicy) and one is not two and one.action is Action.IDLE
+    spec = AgentSpec(name="d", kind="dilu", llm=ScriptedLLMSpec(replies=["Final decision: 1"]))
+    assert pickle.loads(pickle.dumps(spec)) == spec
+    agent = spec.build()
+    assert agent.name == "d"
+    assert getattr(agent, "memory") is None  # no memory given: zero-shot
+
+
+def test_agent_info_and_fingerprint() -> None:
+    a = AgentSpec(name="d", kind="dilu", memory="seed", memory_size=3, shots=2)
+    b = AgentSpec(name="d", kind="dilu", memory="seed", memory_size=3, shots=3)
+    zero = AgentSpec(name="z", kind="dilu", memory="seed", memory_size=0, shots=3)
+    assert a.llm_spec() == EmbeddedLLMSpec()
+    assert (a.info().memory_size, a.info().shots, a.info().model) == (3, 2, "embedded")
+    assert (zero.info().memory_size, zero.info().shots) == (0, 0)
+    assert a.info().fingerprint != b.info().fingerprint
+    assert AgentSpec(name="i", kind="idle").info().memory_size is None
+
+
+def test_check_reports_missing_files(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="does not exist"):
+        AgentSpec(name="d", kind="dilu", memory=str(tmp_path / "nope")).check()
+    with pytest.raises(ConfigError, match="train one"):
+        AgentSpec(name="r", kind="rl", model_path=str(tmp_path / "rl.zip")).check()
+    AgentSpec(name="d", kind="dilu", memory="seed").check()
+    AgentSpec(name="d", kind="dilu", memory=str(tmp_path / "nope"), memory_size=0).check()
+
+
+def test_memory_kinds_parse() -> None:
+    config = parse_config(
+        {"name": "x", "agents": [{"name": "a", "kind": "dilu", "memory": "seed",
+                                  "memory_kinds": ["seed", "correction"]}]}
+    )
+    assert config.agents[0].memory_kinds == (ExperienceKind.SEED, ExperienceKind.CORRECTION)
