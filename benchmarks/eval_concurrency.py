@@ -1,9 +1,15 @@
 """How much concurrent episodes gain when the LLM is a slow server.
 
 Runs the same 16 DiLu episodes (zero-shot, OpenAI-compatible client) against a local
-server that takes 1 s per answer: once one after another (sequential runner), once
-all at once on the thread runner, and prints the wall times and their ratio. The
-records of both runs are checked to be identical (timing fields aside).
+server that takes 1 s per answer: one after another (sequential runner), all at once
+on threads of one process (thread runner, 16 workers), and all at once on 2
+processes of 8 threads each (process runner). It prints the wall times and the
+speed-ups over the sequential run, and checks that the records of every run are
+identical (timing fields aside).
+
+With threads only, environment steps and scene descriptions of all episodes share
+one core (the interpreter lock), which caps the gain at about 16 (1 + c) / (1 + 16 c)
+for c seconds of CPU per decision; processes of threads lift that cap.
 
 The environment is real highway-env on ``highway-fast-v0`` with the fast variant's
 own traffic (20 vehicles, 5 Hz simulation) and 4 lanes at density 2; episodes stop
@@ -50,28 +56,39 @@ def main() -> None:
             shots=0,
             llm=OpenAILLMSpec(base_url=server.base_url, model=server.model, api_key_env=None),
         )
+        half = max(1, args.episodes // 2)
+        runs = {
+            "sequential": {"runner": "sequential"},
+            "thread": {"runner": "thread", "workers": args.episodes},
+            "process": {"runner": "process", "workers": 2, "threads": half},
+        }
         timings = {}
         reports = {}
-        for runner, workers in (("sequential", 1), ("thread", args.episodes)):
+        for label, options in runs.items():
             started = time.perf_counter()
-            reports[runner] = evaluate(
-                spec, FAST_SETTING, seeds, max_steps=args.max_steps, runner=runner, workers=workers
+            reports[label] = evaluate(
+                spec,
+                FAST_SETTING,
+                seeds,
+                max_steps=args.max_steps,
+                **options,  # type: ignore[arg-type]
             )
-            timings[runner] = time.perf_counter() - started
-            decisions = sum(r.decisions for r in reports[runner].records)
+            timings[label] = time.perf_counter() - started
+            decisions = sum(r.decisions for r in reports[label].records)
             print(
-                f"{runner:>10}: {len(seeds)} episodes, {decisions} decisions, "
-                f"{timings[runner]:.1f} s wall (workers={workers})",
+                f"{label:>10}: {len(seeds)} episodes, {decisions} decisions, "
+                f"{timings[label]:.1f} s wall {options}",
                 flush=True,
             )
         peak = server.peak_concurrency
 
-    same = [r.comparable() for r in reports["sequential"].records] == [
-        r.comparable() for r in reports["thread"].records
-    ]
+    baseline = [r.comparable() for r in reports["sequential"].records]
+    same = all([r.comparable() for r in reports[k].records] == baseline for k in runs)
     print(f"peak concurrent requests at the server: {peak}")
     print(f"records identical across runners: {same}")
-    print(f"speed-up (sequential / thread): {timings['sequential'] / timings['thread']:.1f}x")
+    for label in ("thread", "process"):
+        ratio = timings["sequential"] / timings[label]
+        print(f"speed-up sequential / {label}: {ratio:.1f}x")
 
 
 if __name__ == "__main__":

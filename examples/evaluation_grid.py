@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from dilu.errors import MissingDependencyError
 from dilu.eval import (
     AgentSpec,
     EmbeddedLLMSpec,
@@ -25,6 +26,7 @@ from dilu.eval import (
     baseline_specs,
     evaluate,
 )
+from dilu.eval.plots import save_plots
 
 parser = argparse.ArgumentParser(description="Evaluate a grid of DiLu agents and baselines.")
 parser.add_argument(
@@ -60,6 +62,10 @@ agents = [
     for shots in args.shots
 ]
 baselines, notes = baseline_specs(["idle", "teacher"])
+if args.max_steps is not None:
+    notes.append(
+        f"Episodes stopped after at most {args.max_steps} decisions, not the protocol's 30."
+    )
 if args.llm == "scripted":
     notes.append("Scripted models answer from a fixed script: these numbers measure nothing.")
 
@@ -78,9 +84,8 @@ print(report.to_markdown())
 if args.out is not None:
     (args.out / "report.md").write_text(report.to_markdown(), encoding="utf-8")
     try:
-        from dilu.eval.plots import save_plots
-    except ImportError:
-        print("matplotlib is not installed: no plots (pip install 'dilu[plots]')")
+        written = save_plots(report, args.out / "plots")
+    except MissingDependencyError as exc:  # matplotlib is an optional extra
+        print(f"no plots: {exc}")
     else:
-        for path in save_plots(report, args.out / "plots"):
-            print(f"wrote {path}")
+        print("wrote " + ", ".join(str(p) for p in written))

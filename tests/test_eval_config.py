@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 
+from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS, SETTINGS
 from dilu.errors import ConfigError
 from dilu.eval.config import (
@@ -52,8 +53,11 @@ def test_defaults_are_the_protocol() -> None:
 
 def test_settings_may_be_tables() -> None:
     config = parse_config(
-        {"name": "x", "baselines": ["idle"],
-         "settings": ["lane-4-density-2", {"name": "short", "lanes": 3, "duration": 5}]}
+        {
+            "name": "x",
+            "baselines": ["idle"],
+            "settings": ["lane-4-density-2", {"name": "short", "lanes": 3, "duration": 5}],
+        }
     )
     short = config.resolved_settings()[1]
     assert (short.name, short.lanes, short.decisions) == ("short", 3, 5)
@@ -77,9 +81,15 @@ def test_scripted_models_need_explicit_permission() -> None:
         ({"name": "x", "settings": ["lane-4-density-2"] * 2}, "settings repeat"),
         ({"name": "x", "agents": [{"name": "a", "kind": "robot"}]}, "agents.0"),
         ({"name": "x", "agents": [{"name": "a", "kind": "dilu", "shots": -1}]}, "agents.0.shots"),
-        ({"name": "x", "agents": [{"name": "a", "kind": "idle", "memory": "m"}]}, "takes no memory"),
+        (
+            {"name": "x", "agents": [{"name": "a", "kind": "idle", "memory": "m"}]},
+            "takes no memory",
+        ),
         ({"name": "x", "agents": [{"name": "a", "kind": "rl"}]}, "needs model_path"),
-        ({"name": "x", "agents": [{"name": "a", "kind": "dilu", "memory_size": 5}]}, "needs a memory"),
+        (
+            {"name": "x", "agents": [{"name": "a", "kind": "dilu", "memory_size": 5}]},
+            "needs a memory",
+        ),
         ({"name": "x", "agents": [{"name": "teacher", "kind": "teacher"}]}, "names repeat"),
         ({"name": "x", "baselines": []}, "nothing to evaluate"),
         ({"name": "x", "colour": "red"}, "colour"),
@@ -124,7 +134,7 @@ def test_agent_spec_builds_fresh_agents_and_pickles() -> None:
     assert pickle.loads(pickle.dumps(spec)) == spec
     agent = spec.build()
     assert agent.name == "d"
-    assert getattr(agent, "memory") is None  # no memory given: zero-shot
+    assert isinstance(agent, DriverAgent) and agent.memory is None  # no memory: zero-shot
 
 
 def test_agent_info_and_fingerprint() -> None:
@@ -149,7 +159,16 @@ def test_check_reports_missing_files(tmp_path: Path) -> None:
 
 def test_memory_kinds_parse() -> None:
     config = parse_config(
-        {"name": "x", "agents": [{"name": "a", "kind": "dilu", "memory": "seed",
-                                  "memory_kinds": ["seed", "correction"]}]}
+        {
+            "name": "x",
+            "agents": [
+                {
+                    "name": "a",
+                    "kind": "dilu",
+                    "memory": "seed",
+                    "memory_kinds": ["seed", "correction"],
+                }
+            ],
+        }
     )
     assert config.agents[0].memory_kinds == (ExperienceKind.SEED, ExperienceKind.CORRECTION)

@@ -26,10 +26,18 @@ from dilu.types import (
 )
 
 
-def _step(i: int, action: Action, *, speed: float = 20.0, lane: int = 1,
-          status: DecodeStatus = DecodeStatus.PARSED, latency: float = 0.5,
-          tokens: tuple[int, int] = (100, 10), path: DecisionPath = DecisionPath.LLM,
-          vetoed: bool = False) -> StepRecord:
+def _step(
+    i: int,
+    action: Action,
+    *,
+    speed: float = 20.0,
+    lane: int = 1,
+    status: DecodeStatus = DecodeStatus.PARSED,
+    latency: float = 0.5,
+    tokens: tuple[int, int] = (100, 10),
+    path: DecisionPath = DecisionPath.LLM,
+    vetoed: bool = False,
+) -> StepRecord:
     scene = Scene(
         step=i,
         lanes_count=3,
@@ -50,8 +58,9 @@ def _step(i: int, action: Action, *, speed: float = 20.0, lane: int = 1,
     return StepRecord(step=i, scene=scene, decision=decision, env_seconds=0.01)
 
 
-def _episode(seed: int, steps: list[StepRecord], outcome: EpisodeOutcome,
-             setting: str = "lane-4-density-2") -> EpisodeResult:
+def _episode(
+    seed: int, steps: list[StepRecord], outcome: EpisodeOutcome, setting: str = "lane-4-density-2"
+) -> EpisodeResult:
     crashed = outcome is EpisodeOutcome.COLLISION
     return EpisodeResult(
         seed=seed,
@@ -97,8 +106,15 @@ def test_summary_computes_every_protocol_metric() -> None:
     crashed = _episode(
         2,
         [
-            _step(0, Action.FASTER, speed=30, latency=4.0, status=DecodeStatus.FALLBACK,
-                  tokens=(200, 20), vetoed=True),
+            _step(
+                0,
+                Action.FASTER,
+                speed=30,
+                latency=4.0,
+                status=DecodeStatus.FALLBACK,
+                tokens=(200, 20),
+                vetoed=True,
+            ),
         ],
         EpisodeOutcome.COLLISION,
     )

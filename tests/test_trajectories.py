@@ -302,6 +302,16 @@ def test_track_selection_and_edge_margin(recording_dir: Path) -> None:
         list(TrajectoryImporter(ImportOptions(tracks=(999,))).experiences([recording]))
 
 
+def test_teacher_explains_each_observed_decision(recording_dir: Path) -> None:
+    importer = TrajectoryImporter(ImportOptions(limit=10))
+    experiences = list(importer.experiences(find_recordings(recording_dir)))
+    assert {e.action for e in experiences} == set(Action)
+    for e in experiences:
+        assert e.provenance.model == "teacher"
+        assert e.reasoning.strip().splitlines()[-1] == f"Final decision: {e.action.value}"
+    assert importer.report.authors == Counter({"teacher": 10})
+
+
 def test_llm_explainer_keeps_the_observed_decision() -> None:
     scene = Scene(
         lanes_count=3,
@@ -449,19 +459,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def test_cli_imports_the_generated_dataset(
-    recording_dir: Path,
-    tmp_path: Path,
-    capsys: pytest.CaptureFixture[str],
-    monkeypatch: pytest.MonkeyPatch,
+    recording_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    import dilu.trajectories.cli as cli
     from dilu.memory.faiss_store import FaissMemoryStore
 
-    class EchoImporter(TrajectoryImporter):
-        def __init__(self, options: ImportOptions, **_: object) -> None:
-            super().__init__(options, explainer=EchoExplainer())
-
-    monkeypatch.setattr(cli, "TrajectoryImporter", EchoImporter)
     out = tmp_path / "memory"
     argv = ["import-trajectories", str(recording_dir), "--format", "tracks-csv", "--out", str(out)]
     args = _parser().parse_args(
@@ -470,14 +471,20 @@ def test_cli_imports_the_generated_dataset(
     assert args.func(args) == 0
     captured = capsys.readouterr()
     assert "experiences made" in captured.out and "0 -> 8 experiences" in captured.out
+    assert "reasoning by teacher 8" in captured.out
     assert "scan 01_tracks.csv: 100%" in captured.err
     store = FaissMemoryStore.open(out)
     assert len(store) == 8 and {e.provenance.dataset for e in store} == {"syn"}
-    # A second import adds to the store with the embedder it already has.
+    assert store.embedder.embedder_id.startswith("hashing")
+    # A second import adds to the store, which keeps its embedder; a decision already
+    # stored (same key) replaces its copy instead of adding another.
     again = _parser().parse_args([*argv, "--limit", "3", "--tracks", "2,7", "--quiet"])
     assert again.func(again) == 0
-    assert "8 -> " in capsys.readouterr().out
-    assert len(FaissMemoryStore.open(out)) > 8
+    captured = capsys.readouterr()
+    grown = FaissMemoryStore.open(out)
+    assert 8 < len(grown) <= 11 and f"8 -> {len(grown)} experiences" in captured.out
+    assert captured.err == ""
+    assert {e.provenance.track for e in grown} >= {2, 7}
 
 
 def test_cli_rejects_half_given_recording_options(recording_dir: Path, tmp_path: Path) -> None:

@@ -31,21 +31,43 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=None,
         help="where episodes run (default: the config's); thread suits LLM-server agents",
     )
-    p.add_argument("--workers", type=int, default=None, help="episodes at once")
     p.add_argument(
-        "--agents", nargs="+", default=None, metavar="NAME",
+        "--workers",
+        type=int,
+        default=None,
+        help="episodes at once (processes, for the process runner)",
+    )
+    p.add_argument(
+        "--threads", type=int, default=None, help="episodes at once per process (process runner)"
+    )
+    p.add_argument(
+        "--agents",
+        nargs="+",
+        default=None,
+        metavar="NAME",
         help="run only these agents (baselines included), e.g. to run cheap ones first",
     )
-    p.add_argument("--settings", nargs="+", default=None, metavar="SETTING",
-                   help="override the config's settings")
+    p.add_argument(
+        "--settings",
+        nargs="+",
+        default=None,
+        metavar="SETTING",
+        help="override the config's settings",
+    )
     p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
     p.add_argument("--max-steps", type=int, default=None, help="override the decision limit")
     p.add_argument(
-        "--env-id", choices=["highway-v0", "highway-fast-v0"], default=None,
+        "--env-id",
+        choices=["highway-v0", "highway-fast-v0"],
+        default=None,
         help="override the highway-env id (highway-v0 is the protocol)",
     )
     p.add_argument(
-        "--video-seeds", type=int, nargs="+", default=None, metavar="SEED",
+        "--video-seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
         help="write a video of every episode with these seeds",
     )
     p.add_argument("--quiet", action="store_true", help="print only the final table")
@@ -60,6 +82,8 @@ def run(args: argparse.Namespace) -> int:
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
+    if args.threads is not None and args.threads < 1:
+        raise ConfigError(f"--threads must be at least 1, got {args.threads}")
     config = load_config(args.config)
     overrides: dict[str, Any] = {}
     if args.settings:
@@ -83,12 +107,11 @@ def run(args: argparse.Namespace) -> int:
         count += 1
         if args.quiet:
             return
-        limit = record.max_steps or record.decisions
         detail = f" ({record.error})" if record.error else ""
         print(
             f"[{count}] {record.agent.name} {record.setting} seed {record.seed}: "
-            f"{record.success_steps}/{limit} steps, {record.outcome.value}{detail} "
-            f"in {record.wall_seconds:.1f} s",
+            f"{record.outcome.value}{detail}, success steps {record.success_steps}, "
+            f"{record.decisions} decisions in {record.wall_seconds:.1f} s",
             flush=True,
         )
 
@@ -98,6 +121,7 @@ def run(args: argparse.Namespace) -> int:
         source=args.config,
         runner=args.runner,
         workers=args.workers,
+        threads=args.threads,
         agents=args.agents,
         progress=progress,
     )

@@ -80,7 +80,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--lookback",
         type=int,
         default=3,
-        help="decisions before a crash the blame rule looks at (llm reflector)",
+        help="decisions up to a crash that the blame rule looks at",
     )
     p.add_argument(
         "--teacher-check",
@@ -168,11 +168,12 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     """The reflector ``--reflector`` names."""
     if args.reflector == "none":
         return None
-    from dilu.reflect.teacher import TeacherDriver, TeacherReflector
-
     if args.reflector == "teacher":
-        return TeacherReflector()
+        from dilu.reflect.teacher_reflector import TeacherReflector
+
+        return TeacherReflector(lookback=args.lookback)
     from dilu.reflect.llm import LLMReflector
+    from dilu.reflect.teacher import TeacherDriver
 
     return LLMReflector(
         llm,

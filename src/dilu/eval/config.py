@@ -10,7 +10,8 @@ from __future__ import annotations
 import json
 import os
 import sys
-from collections.abc import Iterable, Mapping, Sequence
+import threading
+from collections.abc import Iterable, Mapping
 from itertools import product
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any, Literal
@@ -42,6 +43,7 @@ __all__ = [
     "ScriptedLLMSpec",
     "VideoSpec",
     "baseline_specs",
+    "is_shared_client",
     "load_config",
     "parse_config",
 ]
@@ -127,9 +129,32 @@ class OpenAILLMSpec(_Spec):
             kwargs["max_tokens"] = self.max_tokens
         return OpenAICompatibleClient(self.base_url, self.model, **kwargs)
 
+    def shared(self) -> LLMClient:
+        """This process's one client for this spec, made on first use.
+
+        The HTTP client holds no per-episode state and is thread-safe, so episodes
+        share its connection pool instead of each paying for a new one (TLS setup
+        alone takes tens of milliseconds). `is_shared_client` tells it apart.
+        """
+        with _shared_lock:
+            client = _shared_clients.get(self)
+            if client is None:
+                client = _shared_clients[self] = self.build()
+            return client
+
     def label(self) -> str:
         """The model as reports name it."""
         return self.model
+
+
+_shared_lock = threading.Lock()
+_shared_clients: dict[OpenAILLMSpec, LLMClient] = {}
+
+
+def is_shared_client(llm: object) -> bool:
+    """Whether ``llm`` is a process-wide `OpenAILLMSpec.shared` client (not closed per episode)."""
+    with _shared_lock:
+        return any(llm is client for client in _shared_clients.values())
 
 
 class ScriptedLLMSpec(_Spec):
@@ -159,9 +184,7 @@ class ScriptedLLMSpec(_Spec):
         return self.model
 
 
-LLMSpec = Annotated[
-    EmbeddedLLMSpec | OpenAILLMSpec | ScriptedLLMSpec, Field(discriminator="kind")
-]
+LLMSpec = Annotated[EmbeddedLLMSpec | OpenAILLMSpec | ScriptedLLMSpec, Field(discriminator="kind")]
 """Which LLM a DiLu agent uses, chosen by ``kind``: ``embedded``, ``openai`` or ``scripted``."""
 
 
@@ -306,7 +329,8 @@ class AgentSpec(_Spec):
         from dilu.describe.highway import HighwayDescriptor
 
         memory = None if self.zero_shot else self._memory()
-        llm = self.llm_spec().build()
+        spec = self.llm_spec()
+        llm = spec.shared() if isinstance(spec, OpenAILLMSpec) else spec.build()
         return DriverAgent(
             llm,
             memory,
@@ -326,11 +350,13 @@ class RunnerSpec(_Spec):
     Attributes:
         kind: ``sequential``, ``thread`` (concurrent episodes in one process: LLM
             calls overlap), ``process`` (a local process pool) or ``ray``.
-        workers: concurrent episodes.
+        workers: concurrent episodes (processes, for the process runner).
+        threads: concurrent episodes per process (process runner only).
     """
 
     kind: RunnerKind = "process"
     workers: int = Field(2, ge=1)
+    threads: int = Field(1, ge=1)
 
 
 class VideoSpec(_Spec):
@@ -385,12 +411,12 @@ class ExperimentConfig(_Spec):
 
     name: str = Field(min_length=1)
     description: str = ""
-    settings: list[str | HighwaySetting] = Field(default_factory=lambda: list(SETTINGS))
+    settings: list[str | HighwaySetting] = Field(default_factory=lambda: _all_settings())
     seeds: list[int] = Field(default_factory=lambda: list(PROTOCOL_SEEDS))
     env_id: EnvId | None = None
     max_steps: int | None = Field(None, ge=1)
     agents: list[AgentSpec] = Field(default_factory=list)
-    baselines: list[BaselineKind] = Field(default_factory=lambda: ["idle", "teacher", "rl"])
+    baselines: list[BaselineKind] = Field(default_factory=lambda: _all_baselines())
     rl_model: str = DEFAULT_RL_MODEL
     allow_scripted: bool = False
     detail: Detail = "compact"
@@ -440,9 +466,7 @@ class ExperimentConfig(_Spec):
         repeated = sorted({n for n in names if names.count(n) > 1})
         if repeated:
             raise ValueError(f"agent names repeat: {repeated}; every agent needs its own name")
-        scripted = [
-            a.name for a in self.agents if a.llm is not None and a.llm.kind == "scripted"
-        ]
+        scripted = [a.name for a in self.agents if a.llm is not None and a.llm.kind == "scripted"]
         if scripted and not self.allow_scripted:
             raise ValueError(
                 f"agents {scripted} use a scripted model, which measures nothing; it is for "
@@ -464,6 +488,14 @@ class ExperimentConfig(_Spec):
         """The baselines, then the agents; and notes on any baseline left out."""
         baselines, notes = baseline_specs(self.baselines, self.rl_model)
         return [*baselines, *self.agents], notes
+
+
+def _all_settings() -> list[str | HighwaySetting]:
+    return list(SETTINGS)
+
+
+def _all_baselines() -> list[BaselineKind]:
+    return ["idle", "teacher", "rl"]
 
 
 def baseline_specs(

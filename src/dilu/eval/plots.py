@@ -16,7 +16,14 @@ from dilu.eval.report import EpisodeRecord, EvaluationReport
 
 __all__ = ["plot_success_rate", "plot_success_steps", "save_plots"]
 
-_SHOT_COLOURS = ("#4C72B0", "#DD8452", "#55A868", "#C44E52", "#8172B3", "#937860")
+# matplotlib's tab10, then tab20's lighter shades: distinct for up to 20 agents.
+_PALETTE = (
+    "#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd",
+    "#8c564b", "#e377c2", "#7f7f7f", "#bcbd22", "#17becf",
+    "#aec7e8", "#ffbb78", "#98df8a", "#ff9896", "#c5b0d5",
+    "#c49c94", "#f7b6d2", "#c7c7c7", "#dbdb8d", "#9edae5",
+)  # fmt: skip
+_SHOT_COLOURS = _PALETTE
 _OTHER_COLOUR = "#B0B0B0"
 
 
@@ -76,8 +83,11 @@ def plot_success_steps(report: EvaluationReport) -> Any:
                     continue
                 data.append(values)
                 positions.append(start + i * width)
-                colours.append(_SHOT_COLOURS[shots.index(k) % len(_SHOT_COLOURS)]
-                               if k in shots else _OTHER_COLOUR)
+                colours.append(
+                    _SHOT_COLOURS[shots.index(k) % len(_SHOT_COLOURS)]
+                    if k in shots
+                    else _OTHER_COLOUR
+                )
             ticks.append(x)
             labels.append(f"memory {size}")
             x += 1.0
@@ -90,16 +100,23 @@ def plot_success_steps(report: EvaluationReport) -> Any:
             x += 1.0
         if data:
             boxes = ax.boxplot(
-                data, positions=positions, widths=width * 0.9 if grid else 0.6,
-                patch_artist=True, showfliers=True,
+                data,
+                positions=positions,
+                widths=width * 0.9 if grid else 0.6,
+                patch_artist=True,
+                showfliers=True,
             )
             for patch, colour in zip(boxes["boxes"], colours, strict=True):
                 patch.set_facecolor(colour)
                 patch.set_alpha(0.85)
             for median in boxes["medians"]:
                 median.set_color("black")
-        ax.set_xticks(ticks, labels, rotation=30 if len(ticks) > 4 else 0, ha="right"
-                      if len(ticks) > 4 else "center")
+        ax.set_xticks(
+            ticks,
+            labels,
+            rotation=30 if len(ticks) > 4 else 0,
+            ha="right" if len(ticks) > 4 else "center",
+        )
         ax.set_title(setting)
         ax.set_ylim(-0.5, ceiling + 1)
         ax.axhline(ceiling, color="#888888", linewidth=0.8, linestyle=":")
@@ -139,8 +156,7 @@ def plot_success_rate(report: EvaluationReport) -> Any:
             if records:
                 rates.append(100.0 * sum(r.succeeded for r in records) / len(records))
                 xs.append(j - 0.4 + width * (i + 0.5))
-        bars = ax.bar(xs, rates, width * 0.95, label=agent,
-                      color=_SHOT_COLOURS[i % len(_SHOT_COLOURS)] if i < 6 else None)
+        bars = ax.bar(xs, rates, width * 0.95, label=agent, color=_PALETTE[i % len(_PALETTE)])
         ax.bar_label(bars, fmt="%.0f", fontsize="x-small", padding=1)
     ax.set_xticks(range(len(settings)), settings)
     ax.set_ylim(0, 110)

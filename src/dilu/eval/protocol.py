@@ -57,6 +57,7 @@ def evaluate(
     max_steps: int | None = None,
     runner: str | Runner = "sequential",
     workers: int = 1,
+    threads: int = 1,
     output: str | os.PathLike[str] | None = None,
     env_factory: EnvFactory = highway_env,
     detail: Detail = "compact",
@@ -79,7 +80,8 @@ def evaluate(
             about 10x faster, but not the protocol).
         max_steps: stop each episode after this many decisions.
         runner: ``sequential``, ``thread``, ``process``, ``ray`` or a `Runner`.
-        workers: episodes at once (thread, process and Ray runners).
+        workers: episodes at once (thread and Ray runners) or processes (process runner).
+        threads: episodes at once per process (process runner).
         output: a directory to append records to (``episodes.jsonl``) and resume
             from; episodes already recorded there are not run again.
         env_factory: makes the environment of each episode (picklable for process
@@ -107,7 +109,7 @@ def evaluate(
     if videos is not None and output is None:
         raise ConfigError("videos need an output directory: pass output=DIR")
     run_dir = RunDirectory(output) if output is not None else None
-    chosen_runner = make_runner(runner, workers)
+    chosen_runner = make_runner(runner, workers, threads)
 
     tasks: list[EpisodeTask] = []
     for info, factory in named:
@@ -159,6 +161,7 @@ def run_experiment(
     source: str | os.PathLike[str] | None = None,
     runner: str | Runner | None = None,
     workers: int | None = None,
+    threads: int | None = None,
     agents: Sequence[str] | None = None,
     progress: Callable[[EpisodeRecord], None] | None = None,
 ) -> EvaluationReport:
@@ -172,6 +175,7 @@ def run_experiment(
         source: the config file, copied into ``output`` as given.
         runner: overrides the config's runner kind.
         workers: overrides the config's worker count.
+        threads: overrides the config's threads per process.
         agents: run only the agents (baselines included) with these names; the
             report then covers only them.
         progress: called with each new record.
@@ -213,6 +217,7 @@ def run_experiment(
         max_steps=config.max_steps,
         runner=runner if runner is not None else config.runner.kind,
         workers=workers if workers is not None else config.runner.workers,
+        threads=threads if threads is not None else config.runner.threads,
         output=run_dir.root,
         detail=config.detail,
         videos=config.videos,
@@ -280,9 +285,8 @@ def _named_agents(agents: Agents) -> list[tuple[AgentInfo, AgentFactory]]:
                 )
             items.append((spec.info(), spec))
     elif callable(agents):
-        name = getattr(agents, "name", None)
-        if not isinstance(name, str):
-            name = agents().name
+        attribute = getattr(agents, "name", None)
+        name = attribute if isinstance(attribute, str) else agents().name
         items = [(AgentInfo(name=name), agents)]
     else:
         raise ConfigError(
@@ -336,8 +340,10 @@ def _video_path(
 ) -> str | None:
     if run_dir is None or videos is None:
         return None
-    wanted = videos.wants(agent, setting, seed) if isinstance(videos, VideoSpec) else videos(
-        agent, setting, seed
+    wanted = (
+        videos.wants(agent, setting, seed)
+        if isinstance(videos, VideoSpec)
+        else videos(agent, setting, seed)
     )
     if not wanted:
         return None

@@ -389,14 +389,13 @@ class EvaluationReport(_Model):
         """Setting names, in order of first appearance."""
         return list(dict.fromkeys(r.setting for r in self.records))
 
-    def select(
-        self, agent: str | None = None, setting: str | None = None
-    ) -> list[EpisodeRecord]:
+    def select(self, agent: str | None = None, setting: str | None = None) -> list[EpisodeRecord]:
         """The records of one agent and/or one setting, in order."""
         return [
             r
             for r in self.records
-            if (agent is None or r.agent.name == agent) and (setting is None or r.setting == setting)
+            if (agent is None or r.agent.name == agent)
+            and (setting is None or r.setting == setting)
         ]
 
     def summaries(self) -> list[Summary]:

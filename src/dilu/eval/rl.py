@@ -76,8 +76,13 @@ def scene_observation(scene: Scene) -> np.ndarray:
     for v in near:
         ovx, ovy = v.speed * math.cos(v.heading), v.speed * math.sin(v.heading)
         rows.append(
-            [1.0, (v.x - ego.x) / _RANGE_X, (v.y - ego.y) / width, (ovx - vx) / _RANGE_V,
-             (ovy - vy) / _RANGE_V]
+            [
+                1.0,
+                (v.x - ego.x) / _RANGE_X,
+                (v.y - ego.y) / width,
+                (ovx - vx) / _RANGE_V,
+                (ovy - vy) / _RANGE_V,
+            ]
         )
     rows.extend([[0.0] * _FEATURES] * (NEIGHBOURS + 1 - len(rows)))
     return np.clip(np.asarray(rows, dtype=np.float32).reshape(-1), -1.0, 1.0)
@@ -95,7 +100,7 @@ def _sb3() -> Any:
     return stable_baselines3
 
 
-class SceneGymEnv(gymnasium.Env):  # type: ignore[type-arg]
+class SceneGymEnv(gymnasium.Env):
     """A gymnasium view of a dilu `Environment`, observing `scene_observation`.
 
     An unavailable action is replaced by IDLE, as `RLPolicy` does, so the policy

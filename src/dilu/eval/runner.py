@@ -11,6 +11,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 import multiprocessing
+import queue
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -98,13 +99,12 @@ def run_task(task: EpisodeTask) -> EpisodeRecord:
             f"the factory of agent {task.info.name!r} returned {type(policy).__name__}, "
             "not a dilu.Policy"
         )
-    env = task.env_factory(task.setting, task.video is not None)
-    frames: list[np.ndarray] | None = (
-        [] if task.video is not None and not hasattr(env, "take_frames") else None
-    )
+    render = task.video is not None
+    env = task.env_factory(task.setting, render)
+    frames: list[np.ndarray] | None = [] if render and not hasattr(env, "take_frames") else None
     try:
         result = run_episode(policy, env, task.seed, max_steps=task.max_steps, frames=frames)
-        video = _write_video(task, env, frames, len(result.steps)) if task.video else None
+        video = _write_video(task, env, frames, len(result.steps)) if render else None
     finally:
         env.close()
         _release(policy)
@@ -147,8 +147,10 @@ def _write_video(
 
 
 def _release(policy: Policy) -> None:
+    from dilu.eval.config import is_shared_client
+
     llm = getattr(policy, "llm", None)
-    if isinstance(llm, LLMClient):
+    if isinstance(llm, LLMClient) and not is_shared_client(llm):
         try:
             llm.close()
         except Exception:  # noqa: BLE001 - releasing must not hide the episode's result
@@ -223,17 +225,84 @@ class ThreadRunner(_PoolRunner):
 
 
 class ProcessRunner(_PoolRunner):
-    """Runs ``workers`` episodes at once on a local process pool (``spawn`` start method).
+    """Runs episodes on a local process pool (``spawn`` start method).
 
+    With ``threads`` = 1 each of the ``workers`` processes runs one episode at a
+    time. With more, the tasks are dealt out to the processes in turn and each
+    process runs ``threads`` episodes at once on threads: LLM requests overlap as
+    on the thread runner, while environment steps use every process's core.
     Agent and environment factories must be picklable (an `AgentSpec`, a
     module-level function).
+
+    Args:
+        workers: processes.
+        threads: concurrent episodes per process.
     """
 
     kind = "process"
 
+    def __init__(self, workers: int = 1, threads: int = 1) -> None:
+        super().__init__(workers)
+        if threads < 1:
+            raise ConfigError(f"threads must be at least 1, got {threads}")
+        self.threads = threads
+
+    def __repr__(self) -> str:
+        return f"ProcessRunner(workers={self.workers}, threads={self.threads})"
+
     def _executor(self) -> cf.Executor:
         context = multiprocessing.get_context("spawn")
         return cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
+
+    def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
+        """Run the tasks; yield each record as its episode ends."""
+        if self.threads == 1:
+            yield from super().run(tasks)
+            return
+        if not tasks:
+            return
+        context = multiprocessing.get_context("spawn")
+        results: Any = context.Queue()
+        executor = cf.ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=context,
+            initializer=_set_results_queue,
+            initargs=(results,),
+        )
+        try:
+            batches = [list(tasks[i :: self.workers]) for i in range(self.workers)]
+            futures = [executor.submit(_run_batch, b, self.threads) for b in batches if b]
+            received = 0
+            while received < len(tasks):
+                try:
+                    record = results.get(timeout=0.2)
+                except queue.Empty:
+                    failed = [f for f in futures if f.done() and f.exception() is not None]
+                    if failed:
+                        failed[0].result()  # raises the worker's exception
+                    continue
+                received += 1
+                yield record
+        finally:
+            executor.shutdown(wait=True, cancel_futures=True)
+            results.close()
+
+
+_results_queue: Any = None
+
+
+def _set_results_queue(results: Any) -> None:
+    global _results_queue
+    _results_queue = results
+
+
+def _run_batch(tasks: list[EpisodeTask], threads: int) -> int:
+    """In a worker process: run ``tasks`` on ``threads`` threads, sending each record back."""
+    count = 0
+    for record in ThreadRunner(threads).run(tasks):
+        _results_queue.put(record)
+        count += 1
+    return count
 
 
 class RayRunner(Runner):
@@ -290,18 +359,24 @@ _RUNNERS: dict[str, type[Runner]] = {
 }
 
 
-def make_runner(kind: str | Runner = "sequential", workers: int = 1) -> Runner:
+def make_runner(kind: str | Runner = "sequential", workers: int = 1, threads: int = 1) -> Runner:
     """The runner named ``kind`` (``sequential``, ``thread``, ``process`` or ``ray``).
 
-    A `Runner` instance passes through unchanged.
+    A `Runner` instance passes through unchanged. ``threads`` (episodes at once per
+    process) applies to the process runner only.
 
     Raises:
-        ConfigError: the kind is unknown or ``workers`` is below 1.
+        ConfigError: the kind is unknown, or ``workers`` or ``threads`` is below 1.
     """
     if isinstance(kind, Runner):
         return kind
+    if workers < 1:
+        raise ConfigError(f"workers must be at least 1, got {workers}")
     cls = _RUNNERS.get(kind)
     if cls is None:
         raise ConfigError(f"unknown runner {kind!r}: use one of {sorted(_RUNNERS)}")
+    if cls is ProcessRunner:
+        return ProcessRunner(workers, threads)
+    if threads != 1:
+        raise ConfigError(f"threads applies to the process runner only, not to {kind!r}")
     return cls(workers)
-

@@ -71,7 +71,7 @@ _Formatter = Callable[[list[dict[str, str]]], _Rendered]
 
 
 class LlamaCppClient(LLMClient):
-    """An `LLMClient` that runs a GGUF model in this process with llama-cpp-python.
+    r"""An `LLMClient` that runs a GGUF model in this process with llama-cpp-python.
 
     Chat templates: by default the GGUF's own template is used; when it drops the system
     message (or refuses one), the system text is folded into the first user message.
@@ -84,7 +84,7 @@ class LlamaCppClient(LLMClient):
         User: {user}
         Assistant:
 
-    where each assistant turn ends at the next ``"\\nUser:"``.
+    where each assistant turn ends at the next ``"\nUser:"``.
 
     Prompt reuse: llama-cpp-python keeps the KV cache of the last request and processes
     only the tokens after the common prefix, so a system message and few-shot examples
@@ -334,7 +334,7 @@ class LlamaCppClient(LLMClient):
             )
 
             def call(msgs: list[dict[str, str]]) -> _Rendered:
-                r = jinja(messages=msgs)
+                r = jinja(messages=msgs)  # type: ignore[arg-type]
                 return _Rendered(r.prompt, _stops(r.stop))
 
             formatter: _Formatter = call
@@ -364,7 +364,7 @@ class LlamaCppClient(LLMClient):
         else:
             return None
         if source not in self._grammars:
-            from llama_cpp import LlamaGrammar
+            from llama_cpp.llama_grammar import LlamaGrammar
 
             try:
                 if source.startswith("json:"):
@@ -450,7 +450,7 @@ def _token_text(llama: Any, token: int) -> str:
 
 def _common_prefix(a: Sequence[int], b: Sequence[int]) -> int:
     n = 0
-    for x, y in zip(a, b):
+    for x, y in zip(a, b, strict=False):
         if x != y:
             break
         n += 1

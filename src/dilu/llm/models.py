@@ -76,7 +76,7 @@ class PackagedModel:
 
 
 def model_cache_dir() -> Path:
-    """The folder for models that must be assembled: ``$DILU_MODEL_DIR`` or ``~/.cache/dilu/models``."""
+    """Where assembled models live: ``$DILU_MODEL_DIR``, else ``~/.cache/dilu/models``."""
     override = os.environ.get(MODEL_DIR_ENV)
     return Path(override).expanduser() if override else Path.home() / ".cache" / "dilu" / "models"
 

@@ -8,7 +8,7 @@ included: a store re-embeds on import, so a file moves between embedders and bac
 from __future__ import annotations
 
 import json
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sized
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -89,10 +89,8 @@ def export_experiences(
         OSError: the file cannot be written (the old one, if any, is left as it was).
     """
     target = Path(path).expanduser()
-    known = len(experiences) if hasattr(experiences, "__len__") else None
-    header = ExchangeHeader(
-        dilu_version=_dilu_version(), count=known, source=dict(source or {})
-    )
+    known = len(experiences) if isinstance(experiences, Sized) else None
+    header = ExchangeHeader(dilu_version=_dilu_version(), count=known, source=dict(source or {}))
     written = 0
     with atomic_write(target) as f:
         f.write(header.model_dump_json().encode("utf-8") + b"\n")
@@ -112,7 +110,9 @@ def _parse_header(line: bytes, where: str) -> ExchangeHeader:
     try:
         data = json.loads(line)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise ConfigError(f"{where}: line 1 is not JSON ({exc}); not a dilu experiences file") from exc
+        raise ConfigError(
+            f"{where}: line 1 is not JSON ({exc}); not a dilu experiences file"
+        ) from exc
     if not isinstance(data, dict) or data.get("format") != EXCHANGE_FORMAT:
         raise ConfigError(
             f"{where}: line 1 is not a '{EXCHANGE_FORMAT}' header; export a store with "

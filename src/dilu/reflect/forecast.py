@@ -27,6 +27,7 @@ __all__ = [
     "ego_speeds",
     "level_index",
     "other_occupancy",
+    "other_speeds",
     "positions",
     "target_speed",
 ]

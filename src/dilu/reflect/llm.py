@@ -19,6 +19,7 @@ from dilu.decode import DECISION_PREFIX, FinalLineDecoder
 from dilu.errors import ConfigError, LLMError
 from dilu.llm.base import LLMClient
 from dilu.reflect.base import Reflection, Reflector, Rejection
+from dilu.reflect.blame import Judge, select_blamed_steps
 from dilu.types import (
     Action,
     EpisodeResult,
@@ -47,8 +48,11 @@ BlameRule = Callable[[EpisodeResult], list[int]]
 
 
 class _Assessment(Protocol):
-    safe: bool
-    reason: str
+    @property
+    def safe(self) -> bool: ...
+
+    @property
+    def reason(self) -> str: ...
 
 
 class SafetyCheck(Protocol):
@@ -203,11 +207,21 @@ class LLMReflector(Reflector):
     unavailable action, repeats the faulty action, contradicts itself, or that
     ``teacher_check`` finds unsafe is returned as a `Rejection` and not stored.
 
+    Blame follows `dilu.reflect.blame.select_blamed_steps`: of the collision step
+    and the ``lookback - 1`` decisions before it, a frame is blamed when ``judge``
+    says so, the collision step when no frame is, and the latest
+    ``max_corrections`` blamed frames are kept. The default judge blames a frame
+    whose action the teacher's forecast finds plainly unsafe (``teacher_check``
+    when given, else a default `TeacherDriver`), which catches the late brake or
+    the bad lane change a second or two before the impact that the original
+    code's rule (the last decision that was not SLOWER) missed.
+
     Args:
         llm: the model that reflects (it may differ from the one that drives).
-        blame: chooses the decisions to blame; defaults to
-            `dilu.reflect.teacher.select_blamed_steps` with ``lookback``.
-        lookback: how many decisions before the crash the default rule looks at.
+        lookback: decisions considered, the collision step included.
+        max_corrections: the most blamed decisions (each one LLM request) per episode.
+        judge: says whether a frame's decision is to blame (see `dilu.reflect.blame.Judge`).
+        blame: replaces the whole rule: episode in, blamed step indices out.
         teacher_check: when given, a correction it assesses as unsafe is refused.
         max_reasks: re-asks after an unusable answer.
         generation: generation settings of the reflection requests (the JSON schema
@@ -215,15 +229,18 @@ class LLMReflector(Reflector):
         structured: send ``json_schema`` so backends that support it constrain the answer.
 
     Raises:
-        ConfigError: ``lookback`` is below 1 or ``max_reasks`` is negative.
+        ConfigError: ``lookback`` or ``max_corrections`` is below 1, or ``max_reasks``
+            is negative.
     """
 
     def __init__(
         self,
         llm: LLMClient,
         *,
-        blame: BlameRule | None = None,
         lookback: int = 3,
+        max_corrections: int = 1,
+        judge: Judge | None = None,
+        blame: BlameRule | None = None,
         teacher_check: SafetyCheck | None = None,
         max_reasks: int = 1,
         generation: GenerationSettings | None = None,
@@ -231,10 +248,14 @@ class LLMReflector(Reflector):
     ) -> None:
         if lookback < 1:
             raise ConfigError(f"lookback must be >= 1 decision, got {lookback}")
+        if max_corrections < 1:
+            raise ConfigError(f"max_corrections must be >= 1, got {max_corrections}")
         if max_reasks < 0:
             raise ConfigError(f"max_reasks must be >= 0, got {max_reasks}")
         self.llm = llm
         self.lookback = lookback
+        self.max_corrections = max_corrections
+        self.judge = judge
         self.blame = blame
         self.teacher_check = teacher_check
         self.max_reasks = max_reasks
@@ -244,12 +265,33 @@ class LLMReflector(Reflector):
             else GenerationSettings(temperature=0.0, max_tokens=512)
         )
         self.structured = structured
+        self._default_teacher: SafetyCheck | None = None
 
     def blamed_steps(self, episode: EpisodeResult) -> list[int]:
         """The decisions this reflector blames for ``episode``'s crash."""
         if self.blame is not None:
             return self.blame(episode)
-        raise NotImplementedError
+        judge = self.judge if self.judge is not None else self._unsafe_judge()
+        return select_blamed_steps(
+            episode, lookback=self.lookback, judge=judge, limit=self.max_corrections
+        )
+
+    def _unsafe_judge(self) -> Judge:
+        check: SafetyCheck = (
+            self.teacher_check if self.teacher_check is not None else self._teacher()
+        )
+
+        def unsafe(step: StepRecord) -> bool:
+            return not check.assess(step.scene, step.decision.action).safe
+
+        return unsafe
+
+    def _teacher(self) -> SafetyCheck:
+        if self._default_teacher is None:
+            from dilu.reflect.teacher import TeacherDriver
+
+            self._default_teacher = TeacherDriver()
+        return self._default_teacher
 
     def reflect(self, episode: EpisodeResult) -> Reflection:
         """Correct the blamed decisions of a crashed episode; nothing for a clean one."""

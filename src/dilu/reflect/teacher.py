@@ -24,6 +24,7 @@ from dilu.reflect.forecast import (
     ego_speeds,
     ego_target_lane,
     encounters,
+    other_speeds,
     positions,
     target_speed,
 )
@@ -336,14 +337,17 @@ class TeacherDriver(Policy):
                 f"{self.perception_distance:.0f} m",
             )
         worst = min(found, key=lambda e: e.min_gap)
-        ttcs = [t for t in (e.min_ttc for e in found) if t is not None]
+        # Closing on a vehicle matters in the lane the ego keeps; the lane it leaves
+        # only has to keep a gap.
+        staying = [e for e in found if e.lane == lane]
+        ttcs = [t for t in (e.min_ttc for e in staying) if t is not None]
         min_ttc = min(ttcs) if ttcs else None
         reason = ""
         if worst.min_gap < self.min_gap_m:
             reason = self._gap_reason(scene, worst)
         elif min_ttc is not None and min_ttc < self.ttc_unsafe_s:
             critical = min(
-                (e for e in found if e.min_ttc is not None), key=lambda e: e.min_ttc or 0.0
+                (e for e in staying if e.min_ttc is not None), key=lambda e: e.min_ttc or 0.0
             )
             reason = (
                 f"the time to collision with vehicle {critical.vehicle.id} would drop to "
@@ -408,13 +412,27 @@ class TeacherDriver(Policy):
         return top if self.cruise_speed_mps is None else min(self.cruise_speed_mps, top)
 
     def _prospect(self, scene: Scene, action: Action) -> float:
-        """The highest speed level the lane ``action`` leads to allows, comfortably."""
-        cruise = self._cruise(scene)
-        levels = [v for v in scene.speed_levels if v <= cruise + 1e-9] or [scene.ego.speed]
-        for level in sorted(levels, reverse=True):
-            if self._comfortable(scene, action, self.prospect_horizon_s, first_target=level):
-                return level
-        return min(levels) - 1.0
+        """The speed (m/s) the lane ``action`` leads to lets the ego hold.
+
+        It is the speed at which, ``prospect_horizon_s`` from now, the ego would
+        trail the slowest-progressing vehicle ahead in that lane by exactly the
+        wanted gap (``comfort_gap_m`` + ``time_headway_s`` × speed), capped at the
+        cruise speed. Vehicles moving into the lane count.
+        """
+        horizon = self.prospect_horizon_s
+        lane, _ = ego_occupancy(scene, action, horizon, self.lane_change_s)
+        times = self._times(horizon)
+        best = self._cruise(scene)
+        for enc in self._encounters(scene, action, horizon, brake=False, lanes={lane}):
+            if not enc.ahead:
+                continue
+            v = enc.vehicle
+            ahead_at_end = float(
+                positions(v.x, other_speeds(v, times, self.accel_horizon_s), times)[-1]
+            )
+            room = ahead_at_end - scene.ego.x - (v.length + scene.ego.length) / 2.0
+            best = min(best, (room - self.comfort_gap_m) / (times[-1] + self.time_headway_s))
+        return max(best, 0.0)
 
     def _imposed_braking(self, scene: Scene, action: Action) -> float:
         lane, _ = ego_occupancy(scene, action, self.horizon_s, self.lane_change_s)
@@ -511,15 +529,24 @@ class TeacherDriver(Policy):
         ]
         if analysis.lane != ego.lane:
             lines[0] += f" I am still moving into lane {analysis.lane}."
+        said: set[str] = set()
         lines.append(self._ahead_sentence(analysis))
-        lines.append(self._keep_sentence(analysis))
+        lines.append(self._keep_sentence(analysis, said))
         for change in _LANE_CHANGES:
-            sentence = self._change_sentence(analysis, change)
+            sentence = self._change_sentence(analysis, change, said)
             if sentence:
                 lines.append(sentence)
-        lines.append(self._conclusion(analysis, action))
+        lines.append(self._conclusion(analysis, action, said))
         lines.append(f"{DECISION_PREFIX} {action.value}")
         return "\n".join(lines)
+
+    @staticmethod
+    def _because(reason: str, said: set[str]) -> str:
+        """``": <reason>"`` the first time a reason is given, ``" for the same reason"`` after."""
+        if reason in said:
+            return " for the same reason"
+        said.add(reason)
+        return f": {reason}"
 
     def _ahead_sentence(self, analysis: _Analysis) -> str:
         leader = analysis.leader
@@ -540,11 +567,12 @@ class TeacherDriver(Policy):
             text += ", not closing."
         return text
 
-    def _keep_sentence(self, analysis: _Analysis) -> str:
+    def _keep_sentence(self, analysis: _Analysis, said: set[str]) -> str:
         opts = analysis.options
         headway = f"{self.time_headway_s:g} s"
         faster = opts.get(Action.FASTER)
         idle = opts.get(Action.IDLE)
+        slower = opts.get(Action.SLOWER)
         if faster is not None and faster.comfortable and faster.assessment.safe:
             return "Accelerating keeps a safe gap."
         lead = "I am at my top speed" if faster is None else "Accelerating would cut my headway"
@@ -552,16 +580,18 @@ class TeacherDriver(Policy):
             if faster is None:
                 return f"{lead}, and keeping it is safe."
             return f"{lead} below {headway}; keeping my speed is safe."
-        slower = opts.get(Action.SLOWER)
         if idle is not None and not idle.assessment.safe:
-            tail = f"keeping my speed is unsafe: {idle.assessment.reason}"
+            tail = "keeping my speed is unsafe" + self._because(idle.assessment.reason, said)
         else:
             tail = f"keeping my speed would cut my headway below {headway}"
         if slower is not None and not slower.assessment.safe:
-            return f"{lead}, {tail}; even slowing down is unsafe: {slower.assessment.reason}."
+            return (
+                f"{lead}, {tail}; even slowing down is unsafe"
+                f"{self._because(slower.assessment.reason, said)}."
+            )
         return f"{lead}, and {tail}, so I should slow down."
 
-    def _change_sentence(self, analysis: _Analysis, change: Action) -> str:
+    def _change_sentence(self, analysis: _Analysis, change: Action, said: set[str]) -> str:
         scene = analysis.scene
         side = "left" if change is Action.LANE_LEFT else "right"
         target = analysis.lane + (-1 if change is Action.LANE_LEFT else 1)
@@ -572,24 +602,26 @@ class TeacherDriver(Policy):
             return f"Changing {side} is not possible now."
         a = opt.assessment
         if not a.safe:
-            return f"Changing {side} is unsafe: {a.reason}."
+            return f"Changing {side} is unsafe{self._because(a.reason, said)}."
         if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
             return f"Changing {side} must wait until my current lane change ends."
-        prospect = min(opt.prospect_mps, self._cruise(scene))
-        here = min(analysis.options[analysis.keep].prospect_mps, self._cruise(scene))
+        prospect = opt.prospect_mps
+        here = analysis.options[analysis.keep].prospect_mps
         if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:
             return (
-                f"Changing {side} is safe and lane {target} allows {max(prospect, 0):.1f} m/s "
-                f"against {max(here, 0):.1f} m/s here."
+                f"Changing {side} is safe and lane {target} allows {prospect:.1f} m/s "
+                f"against {here:.1f} m/s here."
             )
         return f"Changing {side} is safe but gains too little."
 
-    def _conclusion(self, analysis: _Analysis, action: Action) -> str:
+    def _conclusion(self, analysis: _Analysis, action: Action, said: set[str]) -> str:
         opt = analysis.options.get(action)
         if opt is None:
             return f"{action.name} is not available, yet I choose it."
         if not opt.assessment.safe:
             if action is analysis.choice:
                 return f"Every option is risky; {_VERB[action]} leaves the most room, so I do."
+            if opt.assessment.reason in said:
+                return f"So I {_VERB[action]}, although that is unsafe."
             return f"So I {_VERB[action]}, although {opt.assessment.reason}."
         return f"So I {_VERB[action]}."

@@ -125,10 +125,10 @@ def check_memory_store(
     iteration give back equal experiences in insertion order; `search` finds an
     experience by its own key and scene first, returns at most ``k`` results sorted
     by score, honours ``min_score`` and ``k == 0``; adding an experience with a
-    stored id replaces it; with ``dedupes``, a stored key updates instead of
-    duplicating; `remove` (unless the store is append-only) forgets experiences
-    for `get`, iteration and `search`; and, given ``reopen``, a saved store comes
-    back equal.
+    stored id replaces it in place; with ``dedupes``, a stored key updates instead
+    of duplicating; `remove` (unless the store is append-only) forgets experiences
+    for `get`, iteration and `search`; a key freed within a batch goes to the next
+    experience that has it; and, given ``reopen``, a saved store comes back equal.
 
     Args:
         store_factory: returns a new, empty store each call.
@@ -183,7 +183,9 @@ def check_memory_store(
             f"{found[0].experience.id} first",
         )
         scores = [r.score for r in found]
-        _expect(scores == sorted(scores, reverse=True), "search", f"scores not descending: {scores}")
+        _expect(
+            scores == sorted(scores, reverse=True), "search", f"scores not descending: {scores}"
+        )
         _expect(found[0].experience == probe, "search", "the recalled experience differs")
     everything = store.search(base[0].key, 100, scene=base[0].scene)
     _expect(
@@ -233,7 +235,9 @@ def check_memory_store(
     except MemoryStoreError:
         removed = None  # append-only store: removal is optional
     if removed is not None:
-        _expect(removed == 1, "remove", f"removing one stored and one unknown id returned {removed}")
+        _expect(
+            removed == 1, "remove", f"removing one stored and one unknown id returned {removed}"
+        )
         _expect(len(store) == len(base) - 1, "remove", "len did not drop after remove")
         _expect(store.get(base[3].id) is None, "remove", "get still finds a removed experience")
         _expect(base[3].id not in [e.id for e in store], "remove", "iteration lists a removed one")
@@ -241,6 +245,20 @@ def check_memory_store(
         _expect(base[3].id not in _ids(hits), "remove", "search still returns a removed experience")
         _expect(store.remove([base[3].id]) == 0, "remove", "removing twice removed something")
         passed.append("remove")
+
+    # One batch moves a stored experience to a new key and gives its old key to a newcomer.
+    moved = base[4].model_copy(update={"key": base[4].key + " | moved"})
+    newcomer = extra[0].model_copy(
+        update={"id": "newcomer", "key": base[4].key, "scene": base[4].scene}
+    )
+    size = len(store)
+    got = store.add([moved, newcomer])
+    _expect(got == [base[4].id, "newcomer"], "rekey", f"a re-keyed batch returned {got}")
+    _expect(len(store) == size + 1, "rekey", "a freed key was not given to the newcomer")
+    back = store.get(base[4].id)
+    _expect(back is not None and back.key == moved.key, "rekey", "the moved key was lost")
+    _expect(store.get("newcomer") == newcomer, "rekey", "the newcomer was not stored as given")
+    passed.append("rekey")
 
     more = store.add(extra[1:])
     _expect(len(more) == len(extra) - 1, "add-more", "a second add returned the wrong ids")
@@ -250,12 +268,16 @@ def check_memory_store(
 
     if reopen is not None:
         before = list(store)
-        probe = store.search(base[0].key, 5, scene=base[0].scene)
+        recalled = store.search(base[0].key, 5, scene=base[0].scene)
         again = reopen(store)
         after = list(again)
         _expect(after == before, "persist", "the reopened store holds different experiences")
         probe_again = again.search(base[0].key, 5, scene=base[0].scene)
-        _expect(_ids(probe_again) == _ids(probe), "persist", "the reopened store searches differently")
+        _expect(
+            _ids(probe_again) == _ids(recalled),
+            "persist",
+            "the reopened store searches differently",
+        )
         passed.append("persist")
 
     other = store_factory()

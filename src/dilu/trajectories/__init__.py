@@ -19,6 +19,7 @@ from dilu.trajectories.importer import (
     ObservedDecision,
     Recording,
     TrajectoryImporter,
+    balanced_sample,
     find_recordings,
     import_trajectories,
 )
@@ -55,6 +56,7 @@ __all__ = [
     "TracksIndex",
     "TrajectoryImporter",
     "available_actions",
+    "balanced_sample",
     "build_scene",
     "carriageways",
     "find_recordings",

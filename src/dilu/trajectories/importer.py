@@ -11,9 +11,10 @@ from __future__ import annotations
 
 import logging
 from collections import Counter
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
@@ -39,11 +40,15 @@ __all__ = [
     "ObservedDecision",
     "Recording",
     "TrajectoryImporter",
+    "balanced_sample",
     "find_recordings",
     "import_trajectories",
+    "spread",
 ]
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 _TRACKS_SUFFIX = "tracks.csv"
 _META_SUFFIX = "recordingMeta.csv"
@@ -322,18 +327,8 @@ class TrajectoryImporter:
         if limit is None or len(ordered) <= limit:
             return ordered
         if not self.options.balance:
-            return _spread(ordered, limit)
-        groups: dict[Action, list[ObservedDecision]] = {}
-        for d in ordered:
-            groups.setdefault(d.action, []).append(d)
-        quota = dict.fromkeys(groups, 0)
-        left = limit
-        while left:
-            for action in sorted(groups):
-                if left and quota[action] < len(groups[action]):
-                    quota[action] += 1
-                    left -= 1
-        chosen = [d for action in sorted(groups) for d in _spread(groups[action], quota[action])]
+            return spread(ordered, limit)
+        chosen = balanced_sample(ordered, lambda d: d.action, limit)
         return sorted(chosen, key=lambda d: (d.recording, d.track, d.frame))
 
     def experiences(self, recordings: Sequence[Recording]) -> Iterator[Experience]:
@@ -402,12 +397,37 @@ class TrajectoryImporter:
                 )
 
 
-def _spread(items: Sequence[ObservedDecision], count: int) -> list[ObservedDecision]:
+def spread(items: Sequence[T], count: int) -> list[T]:
     """``count`` items evenly spaced through ``items`` (all of them if there are fewer)."""
     n = len(items)
     if count >= n:
         return list(items)
     return [items[int((i + 0.5) * n / count)] for i in range(count)]
+
+
+def balanced_sample(items: Sequence[T], action_of: Callable[[T], Action], limit: int) -> list[T]:
+    """At most ``limit`` items shared evenly between the actions ``action_of`` gives them.
+
+    Shares are dealt one at a time to each action in id order; an action that runs out
+    leaves its share to the others. Within an action the items are `spread` over
+    ``items``' order, so the result is deterministic.
+
+    Raises:
+        ConfigError: ``limit`` is below 0.
+    """
+    if limit < 0:
+        raise ConfigError(f"limit must be >= 0, got {limit}")
+    groups: dict[Action, list[T]] = {}
+    for item in items:
+        groups.setdefault(action_of(item), []).append(item)
+    quota = dict.fromkeys(groups, 0)
+    left = min(limit, len(items))
+    while left:
+        for action in sorted(groups):
+            if left and quota[action] < len(groups[action]):
+                quota[action] += 1
+                left -= 1
+    return [item for action in sorted(groups) for item in spread(groups[action], quota[action])]
 
 
 def import_trajectories(

@@ -143,8 +143,9 @@ class SentenceTransformerEmbedder(Embedder):
                 f"the default {DEFAULT_TEXT_MODEL}"
             ) from exc
         # sentence-transformers 5.x renamed the method; accept both spellings.
-        get_dim = getattr(model, "get_embedding_dimension", None) or getattr(
-            model, "get_sentence_embedding_dimension"
+        get_dim = (
+            getattr(model, "get_embedding_dimension", None)
+            or model.get_sentence_embedding_dimension
         )
         dim = int(get_dim() or 0)
         if hasattr(self, "dim") and self.dim != dim:

@@ -1,0 +1,202 @@
+"""Offline reflection by the rule-based teacher: the paper's "ask a human expert" route, no LLM.
+
+`TeacherReflector` rewrites a crashed episode's faulty decisions with the teacher's
+own choice and reasoning; `vet_correction` lets any reflector refuse a correction
+the teacher finds plainly unsafe.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+from dilu.describe.base import Descriptor
+from dilu.describe.highway import HighwayDescriptor
+from dilu.errors import ConfigError
+from dilu.reflect.base import Reflection, Reflector, Rejection
+from dilu.reflect.blame import crash_step, select_blamed_steps
+from dilu.reflect.teacher import TeacherDriver
+from dilu.types import (
+    Action,
+    Decision,
+    EpisodeResult,
+    Experience,
+    ExperienceKind,
+    Provenance,
+    StepRecord,
+)
+
+__all__ = ["TeacherReflector", "vet_correction"]
+
+
+class TeacherReflector(Reflector):
+    """Corrects a crashed episode with the teacher's decisions and reasoning.
+
+    Blame follows `dilu.reflect.blame.select_blamed_steps`: over the last
+    ``lookback`` decisions up to the collision, a frame is blamed when the teacher
+    judges its action plainly unsafe (`TeacherDriver.assess`) or, with
+    ``blame_disagreement``, when the teacher would have chosen another action; the
+    collision step is blamed when no frame is, and the latest ``max_corrections``
+    blamed frames are kept.
+
+    Each blamed frame becomes a correction memory: the frame's scenario (the
+    decision's own `ScenarioText`, or the descriptor's text for its scene), the
+    teacher's reasoning and action, and a one-sentence lesson. A frame where the
+    teacher would repeat the faulty action, or names one that is not available,
+    is rejected instead.
+
+    Args:
+        teacher: the expert; a default `TeacherDriver` if omitted.
+        descriptor: describes frames whose decision carries no scenario text.
+        lookback: decisions considered, the collision step included.
+        max_corrections: the most corrections per episode.
+        blame_disagreement: also blame frames where the teacher would have acted otherwise.
+
+    Raises:
+        ConfigError: ``lookback`` or ``max_corrections`` is below 1.
+    """
+
+    def __init__(
+        self,
+        teacher: TeacherDriver | None = None,
+        *,
+        descriptor: Descriptor | None = None,
+        lookback: int = 3,
+        max_corrections: int = 2,
+        blame_disagreement: bool = True,
+    ) -> None:
+        if lookback < 1:
+            raise ConfigError(f"lookback must be at least 1 decision, got {lookback}")
+        if max_corrections < 1:
+            raise ConfigError(f"max_corrections must be at least 1, got {max_corrections}")
+        self.teacher = teacher if teacher is not None else TeacherDriver()
+        self.descriptor = descriptor if descriptor is not None else HighwayDescriptor()
+        self.lookback = lookback
+        self.max_corrections = max_corrections
+        self.blame_disagreement = blame_disagreement
+
+    def __repr__(self) -> str:
+        return (
+            f"TeacherReflector(lookback={self.lookback}, max_corrections={self.max_corrections}, "
+            f"blame_disagreement={self.blame_disagreement})"
+        )
+
+    def judge(self, step: StepRecord) -> bool:
+        """Whether ``step``'s action is to blame: plainly unsafe, or not what the teacher would do."""
+        return self._faulty(step, lambda: self.teacher.decide(step.scene).action)
+
+    def _faulty(self, step: StepRecord, teacher_action: Callable[[], Action]) -> bool:
+        action = step.decision.action
+        if not self.teacher.assess(step.scene, action).safe:
+            return True
+        return self.blame_disagreement and teacher_action() is not action
+
+    def reflect(self, episode: EpisodeResult) -> Reflection:
+        """Return the teacher's corrections for ``episode`` (none when it did not crash)."""
+        result = Reflection(episode_id=episode.episode_id)
+        last = crash_step(episode)
+        if last is None:
+            return result
+        decisions: dict[int, Decision] = {}
+
+        def teacher_decision(step: StepRecord) -> Decision:
+            if step.step not in decisions:
+                decisions[step.step] = self.teacher.decide(step.scene)
+            return decisions[step.step]
+
+        def judge(step: StepRecord) -> bool:
+            return self._faulty(step, lambda: teacher_decision(step).action)
+
+        result.blamed_steps = select_blamed_steps(
+            episode, lookback=self.lookback, judge=judge, limit=self.max_corrections
+        )
+        by_index = {s.step: s for s in episode.steps}
+        for index in result.blamed_steps:
+            step = by_index[index]
+            correction = teacher_decision(step)
+            rejection = self._rejection(step, correction)
+            if rejection is not None:
+                result.rejected.append(rejection)
+                continue
+            result.experiences.append(
+                self._experience(episode, step, correction, last.step - step.step)
+            )
+        return result
+
+    def _rejection(self, step: StepRecord, correction: Decision) -> Rejection | None:
+        faulty = step.decision.action
+        if correction.action is faulty:
+            return Rejection(
+                step=step.step,
+                reason="repeats-faulty-action",
+                detail=f"the teacher would also choose {faulty.name} here",
+                raw_text=correction.raw_text,
+            )
+        if correction.action not in step.scene.available_actions:
+            return Rejection(
+                step=step.step,
+                reason="unavailable-action",
+                detail=f"{correction.action.name} is not available in this frame",
+                raw_text=correction.raw_text,
+            )
+        return None
+
+    def _experience(
+        self, episode: EpisodeResult, step: StepRecord, correction: Decision, before_crash: int
+    ) -> Experience:
+        scenario = step.decision.scenario or self.descriptor.describe(step.scene)
+        return Experience(
+            key=scenario.key,
+            scenario=scenario.description,
+            actions=scenario.actions,
+            reasoning=correction.raw_text,
+            action=correction.action,
+            kind=ExperienceKind.CORRECTION,
+            scene=step.scene,
+            lesson=self._lesson(step, correction.action, before_crash),
+            provenance=Provenance(
+                source="teacher",
+                episode_id=episode.episode_id,
+                seed=episode.seed,
+                frame=step.step,
+                setting=episode.setting,
+                model=self.teacher.name,
+            ),
+        )
+
+    def _lesson(self, step: StepRecord, corrected: Action, before_crash: int) -> str:
+        faulty = step.decision.action
+        verdict = self.teacher.assess(step.scene, faulty)
+        better = f"{corrected.name} ({corrected.meaning}) was the safe choice."
+        if not verdict.safe:
+            return f"{faulty.name} was unsafe here because {verdict.reason}; {better}"
+        when = (
+            "in this very step"
+            if before_crash == 0
+            else f"{before_crash} decision{'s' if before_crash > 1 else ''} later"
+        )
+        return f"{faulty.name} here led to a collision {when}; {better}"
+
+
+def vet_correction(experience: Experience, teacher: TeacherDriver) -> Rejection | None:
+    """Refuse a correction whose action the teacher finds plainly unsafe in its scene.
+
+    Args:
+        experience: the candidate memory; it must carry its `Scene` to be checked.
+        teacher: the judge.
+
+    Returns:
+        A ``teacher-unsafe`` rejection, or ``None`` when the action passes (or the
+        experience has no scene to check it against).
+    """
+    if experience.scene is None:
+        return None
+    verdict = teacher.assess(experience.scene, experience.action)
+    if verdict.safe:
+        return None
+    frame = experience.provenance.frame
+    return Rejection(
+        step=frame if frame is not None else experience.scene.step,
+        reason="teacher-unsafe",
+        detail=f"{experience.action.name} is unsafe: {verdict.reason}",
+        raw_text=experience.reasoning,
+    )

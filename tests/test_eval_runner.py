@@ -1,0 +1,267 @@
+from __future__ import annotations
+
+import json
+import threading
+from pathlib import Path
+
+import pytest
+
+from dilu.config import HighwaySetting
+from dilu.envs.base import Environment
+from dilu.errors import ConfigError, MissingDependencyError
+from dilu.eval import (
+    AgentSpec,
+    EvaluationReport,
+    ScriptedLLMSpec,
+    ThreadRunner,
+    VideoSpec,
+    evaluate,
+    make_runner,
+)
+from dilu.eval.output import EpisodeLog
+from dilu.policy import ConstantPolicy, Policy
+from dilu.testing import TinyEnvironment
+from dilu.types import Action, Decision, EpisodeOutcome, Scene
+from eval_fixtures import make_memory
+
+# The real highway-env, with highway-fast-v0's own light traffic, so a step takes ms.
+FAST = HighwaySetting(
+    name="lane-4-density-2-fast",
+    env_id="highway-fast-v0",
+    lanes=4,
+    density=2.0,
+    vehicles_count=20,
+    simulation_frequency=5,
+)
+TINY = HighwaySetting(name="tiny", lanes=3, duration=6)
+SEEDS = [101, 202, 303]
+
+IDLE = AgentSpec(name="idle", kind="idle")
+REPLIES = ["Slow down.\nFinal decision: 4", "Keep on.\nFinal decision: 1"]
+
+
+@pytest.fixture(scope="module")
+def scripted(tmp_path_factory: pytest.TempPathFactory) -> AgentSpec:
+    """A scripted DiLu agent that recalls from a saved store."""
+    memory = make_memory(tmp_path_factory.mktemp("memory") / "store")
+    return AgentSpec(
+        name="scripted",
+        kind="dilu",
+        memory=str(memory),
+        memory_size=4,
+        shots=2,
+        llm=ScriptedLLMSpec(replies=REPLIES),
+    )
+
+
+def tiny_env(setting: HighwaySetting, render: bool = False) -> Environment:
+    return TinyEnvironment(lanes=setting.lanes, decisions=setting.decisions)
+
+
+def _comparable(report: EvaluationReport) -> list[dict[str, object]]:
+    return [r.comparable() for r in report.records]
+
+
+def test_sequential_and_thread_runners_give_identical_records_on_highway(
+    scripted: AgentSpec,
+) -> None:
+    kwargs = {"max_steps": 3}
+    one = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="sequential", **kwargs)
+    two = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="thread", workers=2, **kwargs)
+    assert [r.key for r in one.records] == [
+        ("scripted", FAST.name, 101),
+        ("scripted", FAST.name, 202),
+        ("idle", FAST.name, 101),
+        ("idle", FAST.name, 202),
+    ]
+    assert _comparable(one) == _comparable(two)
+    first = one.records[0]
+    assert first.env_id == "highway-fast-v0" and first.decisions == 3
+    assert first.episode is not None and first.episode.steps[0].decision.recalled_ids
+    assert first.statuses and first.prompt_tokens[0] > 0
+
+
+@pytest.mark.slow
+def test_process_runner_gives_identical_records(scripted: AgentSpec) -> None:
+    kwargs = {"max_steps": 3}
+    one = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="sequential", **kwargs)
+    two = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="process", workers=2, **kwargs)
+    assert _comparable(one) == _comparable(two)
+
+
+@pytest.mark.slow
+def test_ray_runner_gives_identical_records(scripted: AgentSpec) -> None:
+    pytest.importorskip("ray")
+    one = evaluate([scripted], FAST, SEEDS[:2], max_steps=2)
+    two = evaluate([scripted], FAST, SEEDS[:2], max_steps=2, runner="ray", workers=2)
+    assert _comparable(one) == _comparable(two)
+
+
+def test_resume_skips_recorded_episodes(tmp_path: Path) -> None:
+    calls: list[tuple[str, int]] = []
+
+    def progress(record: object) -> None:
+        calls.append((record.agent.name, record.seed))  # type: ignore[attr-defined]
+
+    first = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path, progress=progress)
+    assert len(calls) == 3
+    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    assert len(lines) == 3
+
+    again = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path, progress=progress)
+    assert len(calls) == 3, "a rerun runs nothing"
+    assert [r.model_dump() for r in again.records] == [r.model_dump() for r in first.records]
+
+    # Drop the middle episode and cut the last line short, as a crash would.
+    text = lines[0] + "\n" + lines[2][: len(lines[2]) // 2]
+    (tmp_path / "episodes.jsonl").write_text(text)
+    third = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path, progress=progress)
+    assert sorted(calls[3:]) == [("idle", 202), ("idle", 303)]
+    assert _comparable(third) == _comparable(first)
+    assert len(EpisodeLog(tmp_path / "episodes.jsonl").load()) == 3
+    for line in (tmp_path / "episodes.jsonl").read_text().splitlines():
+        json.loads(line)
+
+    # More seeds extend the same directory.
+    evaluate(IDLE, TINY, [*SEEDS, 404], env_factory=tiny_env, output=tmp_path, progress=progress)
+    assert calls[-1] == ("idle", 404) and len(calls) == 6
+
+
+def test_resume_refuses_another_experiment_under_the_same_name(tmp_path: Path) -> None:
+    evaluate(IDLE, TINY, SEEDS[:1], env_factory=tiny_env, output=tmp_path)
+    faster = AgentSpec(name="idle", kind="teacher")
+    with pytest.raises(ConfigError, match="different experiment"):
+        evaluate(faster, TINY, SEEDS[:1], env_factory=tiny_env, output=tmp_path)
+    with pytest.raises(ConfigError, match="different experiment"):
+        evaluate(IDLE, TINY, SEEDS[:1], env_factory=tiny_env, output=tmp_path, max_steps=2)
+
+
+def test_a_corrupt_line_in_the_middle_is_an_error(tmp_path: Path) -> None:
+    evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
+    path = tmp_path / "episodes.jsonl"
+    lines = path.read_text().splitlines()
+    path.write_text("not json\n" + lines[1] + "\n")
+    with pytest.raises(ConfigError, match="line 1"):
+        evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
+
+
+class _Flaky(Policy):
+    """Fails while ``broken`` is set: its episodes end with outcome error."""
+
+    broken = True
+
+    def decide(self, scene: Scene) -> Decision:
+        if _Flaky.broken:
+            raise RuntimeError("the model fell over")
+        return ConstantPolicy(Action.SLOWER).decide(scene)
+
+
+def test_error_episodes_are_recorded_and_retried(tmp_path: Path) -> None:
+    agents = {"flaky": _Flaky}
+    report = evaluate(agents, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
+    assert [r.outcome for r in report.records] == [EpisodeOutcome.ERROR] * 2
+    assert "RuntimeError: the model fell over" in str(report.records[0].error)
+    assert report.summary("flaky", "tiny").errors == 2
+    assert "(2 errors)" in report.to_markdown()
+    _Flaky.broken = False
+    try:
+        again = evaluate(agents, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
+    finally:
+        _Flaky.broken = True
+    assert all(r.outcome is not EpisodeOutcome.ERROR for r in again.records)
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 4
+
+
+def test_factories_by_name_and_by_policy_name() -> None:
+    report = evaluate(
+        {"left": lambda: ConstantPolicy(Action.LANE_LEFT), "idle": IDLE},
+        TINY,
+        SEEDS[:1],
+        env_factory=tiny_env,
+    )
+    assert report.agents == ["left", "idle"]
+    assert report.records[0].agent.kind == "custom"
+    assert report.records[1].agent.kind == "idle"
+    named = evaluate(lambda: ConstantPolicy(Action.SLOWER), TINY, SEEDS[:1], env_factory=tiny_env)
+    assert named.agents == ["always-slower"]
+
+
+def test_each_episode_gets_a_fresh_agent() -> None:
+    made: list[Policy] = []
+    lock = threading.Lock()
+
+    def factory() -> Policy:
+        policy = ConstantPolicy(Action.IDLE)
+        with lock:
+            made.append(policy)
+        return policy
+
+    evaluate({"idle": factory}, TINY, SEEDS, env_factory=tiny_env, runner=ThreadRunner(3))
+    assert len(made) == 3 and len({id(p) for p in made}) == 3
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"seeds": []}, "seeds is empty"),
+        ({"seeds": [1, 1]}, "seeds repeat"),
+        ({"seeds": [-1]}, "non-negative"),
+        ({"settings": []}, "settings is empty"),
+        ({"settings": ["nowhere"]}, "unknown setting"),
+        ({"max_steps": 0}, "max_steps"),
+        ({"runner": "cluster"}, "unknown runner"),
+        ({"workers": 0}, "workers must be at least 1"),
+        ({"videos": VideoSpec()}, "videos need an output directory"),
+        ({"env_id": "highway-v9"}, "env_id"),
+        ({"detail": "everything"}, "detail"),
+    ],
+)
+def test_bad_arguments_are_refused(kwargs: dict[str, object], message: str) -> None:
+    args: dict[str, object] = {"settings": TINY, "seeds": SEEDS[:1], "env_factory": tiny_env}
+    args.update(kwargs)
+    with pytest.raises(ConfigError, match=message):
+        evaluate(IDLE, **args)  # type: ignore[arg-type]
+
+
+def test_bad_agents_are_refused() -> None:
+    with pytest.raises(ConfigError, match="names repeat"):
+        evaluate([IDLE, IDLE], TINY, SEEDS[:1], env_factory=tiny_env)
+    with pytest.raises(ConfigError, match="must hold AgentSpecs"):
+        evaluate([lambda: ConstantPolicy()], TINY, SEEDS[:1], env_factory=tiny_env)  # type: ignore[list-item]
+    with pytest.raises(ConfigError, match="not a dilu.Policy"):
+        evaluate({"x": lambda: "car"}, TINY, SEEDS[:1], env_factory=tiny_env)  # type: ignore[dict-item,return-value]
+    with pytest.raises(ConfigError, match="not a factory"):
+        evaluate({"x": 3}, TINY, SEEDS[:1], env_factory=tiny_env)  # type: ignore[dict-item]
+
+
+def test_make_runner() -> None:
+    runner = ThreadRunner(4)
+    assert make_runner(runner) is runner
+    assert make_runner("sequential", 8).workers == 1
+    assert make_runner("process", 3).workers == 3
+
+
+def test_ray_runner_names_its_extra(monkeypatch: pytest.MonkeyPatch) -> None:
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_ray(name: str, *args: object, **kwargs: object) -> object:
+        if name == "ray":
+            raise ImportError("no ray here")
+        return real_import(name, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(builtins, "__import__", no_ray)
+    with pytest.raises(MissingDependencyError, match=r"dilu\[ray\]"):
+        evaluate(IDLE, TINY, SEEDS[:1], env_factory=tiny_env, runner="ray")
+
+
+@pytest.mark.slow
+def test_videos_on_request(tmp_path: Path) -> None:
+    report = evaluate(
+        [IDLE], FAST, SEEDS[:2], max_steps=2, output=tmp_path, videos=VideoSpec(seeds=[101])
+    )
+    with_video, without = report.records
+    assert with_video.video == f"videos/idle/{FAST.name}-seed101.mp4"
+    assert (tmp_path / with_video.video).stat().st_size > 1000
+    assert without.video is None

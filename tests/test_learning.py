@@ -1,0 +1,562 @@
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from dilu.agent import DriverAgent
+from dilu.config import PROTOCOL_SEEDS, HighwaySetting
+from dilu.errors import ConfigError
+from dilu.learning import (
+    LOG_NAME,
+    LearningEpisode,
+    experience_id,
+    learn,
+    plot_learning,
+    read_learning_log,
+)
+from dilu.memory.faiss_store import FaissMemoryStore
+from dilu.reflect.llm import LLMReflector
+from dilu.reflect.success import SuccessSampler
+from dilu.testing import ScriptedLLM, TinyEnvironment
+from dilu.types import (
+    Action,
+    Decision,
+    DecisionPath,
+    DecodeStatus,
+    EpisodeOutcome,
+    EpisodeResult,
+    Experience,
+    ExperienceKind,
+    GenerationSettings,
+    ScenarioText,
+    StepRecord,
+)
+
+SRC = Path(__file__).resolve().parents[1] / "src"
+
+# A light highway: few vehicles and a coarse simulation keep each step cheap, while
+# the road, the ego and the collisions are highway-env's own.
+LIGHT = HighwaySetting(
+    name="lane-3-density-2-light",
+    env_id="highway-fast-v0",
+    lanes=3,
+    density=2.0,
+    vehicles_count=15,
+    simulation_frequency=5,
+)
+# With an always-IDLE driver and 6 decisions: 101, 103 and 106 run clean, 102 and 105 crash.
+CLEAN_SEEDS = [101, 103]
+CRASH_SEEDS = [102, 105]
+MAX_STEPS = 6
+
+REFLECTION = json.dumps(
+    {
+        "analysis": "I kept my speed behind a slower car.",
+        "corrected_reasoning": "The car ahead is slower and close, so I slow down.",
+        "corrected_action": 4,
+        "lesson": "Slow down early behind a slower car.",
+    }
+)
+
+
+def driving_llm(reflection: str = REFLECTION) -> ScriptedLLM:
+    """Drives IDLE with a line of reasoning; answers reflection requests with ``reflection``."""
+
+    def reply(messages: Any, settings: GenerationSettings | None) -> str:
+        if settings is not None and settings.json_schema is not None:
+            return reflection
+        return "The lane ahead is clear enough, I keep my speed.\nFinal decision: 1"
+
+    return ScriptedLLM(reply, model="scripted-driver")
+
+
+@pytest.fixture(scope="module")
+def highway() -> Any:
+    from dilu.envs.highway import HighwayEnvironment
+
+    env = HighwayEnvironment(LIGHT)
+    yield env
+    env.close()
+
+
+def teacher_agent(memory: FaissMemoryStore, llm: ScriptedLLM | None = None) -> DriverAgent:
+    from dilu.reflect.teacher_reflector import TeacherReflector
+
+    return DriverAgent(llm or driving_llm(), memory, reflector=TeacherReflector())
+
+
+def stored_ids(store: FaissMemoryStore) -> list[str]:
+    return [e.id for e in store]
+
+
+# ------------------------------------------------------------ success sampler
+
+
+def _step(i: int, action: Action, **decision: Any) -> StepRecord:
+    from dilu.testing.tiny_env import TinyEnvironment as Tiny
+
+    scene = Tiny().reset(0)
+    fields: dict[str, Any] = {
+        "action": action,
+        "status": DecodeStatus.PARSED,
+        "scenario": ScenarioText(description=f"scene {i}", actions="acts", key=f"key {i}"),
+        "raw_text": f"Reasoning {i}.\nFinal decision: {action.value}",
+    }
+    fields.update(decision)
+    return StepRecord(step=i, scene=scene, decision=Decision(**fields))
+
+
+def _episode(steps: list[StepRecord], outcome: EpisodeOutcome) -> EpisodeResult:
+    return EpisodeResult(
+        seed=7,
+        setting="tiny",
+        steps=steps,
+        outcome=outcome,
+        crashed=outcome is EpisodeOutcome.COLLISION,
+        success_steps=len(steps),
+    )
+
+
+def test_sampler_takes_every_nth_and_changed_frames() -> None:
+    actions = [1, 1, 1, 3, 3, 3, 3, 1, 1, 1]
+    episode = _episode(
+        [_step(i, Action(a)) for i, a in enumerate(actions)], EpisodeOutcome.COMPLETED
+    )
+    assert SuccessSampler(every=5, on_change=False).key_frames(episode) == [0, 5]
+    assert SuccessSampler(every=None, on_change=True).key_frames(episode) == [3, 7]
+    assert SuccessSampler(every=4).key_frames(episode) == [0, 3, 4, 7, 8]
+    assert SuccessSampler(every=1, max_per_episode=3).key_frames(episode) == [0, 4, 9]
+
+
+def test_sampler_stores_the_agents_own_reasoning_and_executed_action() -> None:
+    episode = _episode([_step(i, Action.FASTER) for i in range(6)], EpisodeOutcome.COMPLETED)
+    sample = SuccessSampler(every=5).sample(episode, model="m")
+    assert [e.provenance.frame for e in sample.experiences] == [0, 5]
+    first = sample.experiences[0]
+    step = episode.steps[0]
+    assert step.decision.scenario is not None
+    assert first.kind is ExperienceKind.SUCCESS
+    assert first.action is Action.FASTER
+    assert first.reasoning == step.decision.raw_text
+    assert (first.key, first.scenario, first.actions) == ("key 0", "scene 0", "acts")
+    p = first.provenance
+    assert (p.source, p.episode_id, p.seed, p.frame, p.model) == (
+        "episode",
+        episode.episode_id,
+        7,
+        0,
+        "m",
+    )
+
+
+def test_sampler_skips_junk_frames_and_says_why() -> None:
+    steps = [
+        _step(0, Action.IDLE, status=DecodeStatus.FALLBACK),
+        _step(1, Action.IDLE, vetoed=True, veto_reason="too close"),
+        _step(2, Action.IDLE, path=DecisionPath.MEMORY),
+        _step(3, Action.IDLE, raw_text="1"),
+        _step(4, Action.IDLE, scenario=None),
+        _step(5, Action.IDLE, status=DecodeStatus.REASKED),
+        _step(6, Action.IDLE),
+    ]
+    sample = SuccessSampler(every=1).sample(_episode(steps, EpisodeOutcome.COMPLETED))
+    assert [e.provenance.frame for e in sample.experiences] == [6]
+    assert [(r.step, r.reason) for r in sample.rejected] == [
+        (0, "decode-fallback"),
+        (1, "vetoed"),
+        (2, "not-llm"),
+        (3, "no-reasoning"),
+        (4, "no-scenario"),
+        (5, "decode-reasked"),
+    ]
+
+
+@pytest.mark.parametrize("outcome", [EpisodeOutcome.COLLISION, EpisodeOutcome.ERROR])
+def test_sampler_ignores_episodes_that_did_not_run_clean(outcome: EpisodeOutcome) -> None:
+    episode = _episode([_step(i, Action.IDLE) for i in range(6)], outcome)
+    sample = SuccessSampler(every=1).sample(episode)
+    assert sample.experiences == [] and sample.rejected == []
+
+
+def test_sampler_needs_a_rule() -> None:
+    with pytest.raises(ValueError, match="no frame"):
+        SuccessSampler(every=None, on_change=False)
+
+
+# ------------------------------------------------- end to end on highway-env
+
+
+@pytest.mark.slow
+def test_memory_grows_with_the_right_kinds(highway: Any, tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    agent = teacher_agent(memory)
+    seeds = [CLEAN_SEEDS[0], CRASH_SEEDS[0], CLEAN_SEEDS[1], CRASH_SEEDS[1]]
+    report = learn(
+        agent,
+        highway,
+        seeds,
+        out_dir=tmp_path / "out",
+        success=SuccessSampler(every=3),
+        max_steps=MAX_STEPS,
+    )
+    by_seed = {e.seed: e for e in report.episodes}
+    assert [e.seed for e in report.episodes] == seeds
+    for seed in CLEAN_SEEDS:
+        entry = by_seed[seed]
+        assert entry.outcome is EpisodeOutcome.STOPPED and entry.success_steps == MAX_STEPS
+        assert {a.kind for a in entry.added} == {ExperienceKind.SUCCESS}
+        assert [a.frame for a in entry.added] == [0, 3]
+    for seed in CRASH_SEEDS:
+        entry = by_seed[seed]
+        assert entry.outcome is EpisodeOutcome.COLLISION
+        assert entry.blamed_steps
+        kinds = {a.kind for a in entry.added}
+        assert kinds <= {ExperienceKind.CORRECTION}
+        assert len(entry.added) + len(entry.rejected) == len(entry.blamed_steps)
+    assert report.added_by_kind()["correction"] >= 1
+    # The store holds exactly what the log says was added, each once.
+    ids = stored_ids(memory)
+    assert len(ids) == len(set(ids))
+    assert set(ids) == {a.id for e in report.episodes for a in e.added}
+    assert report.episodes[-1].memory_size == len(memory)
+    for exp in memory:
+        if exp.kind is ExperienceKind.CORRECTION:
+            assert exp.provenance.source == "teacher" and exp.action is not Action.IDLE
+        else:
+            assert exp.action is Action.IDLE and exp.reasoning.endswith("Final decision: 1")
+    # The saved store and the log on disk agree with the report.
+    reopened = FaissMemoryStore.open(tmp_path / "memory")
+    assert stored_ids(reopened) == ids
+    assert read_learning_log(tmp_path / "out") == report.episodes
+
+
+@pytest.mark.slow
+def test_live_memories_are_recalled_in_the_next_episode(highway: Any, tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    llm = driving_llm()
+    agent = teacher_agent(memory, llm)
+    first = learn(agent, highway, [CLEAN_SEEDS[0]], max_steps=MAX_STEPS)
+    new_ids = {a.id for a in first.episodes[0].added}
+    assert new_ids
+    result = agent.run_episode(highway, CLEAN_SEEDS[1], max_steps=1)
+    assert set(result.steps[0].decision.recalled_ids) & new_ids
+    # ... and they reach the prompt as few-shot answers.
+    prompt = result.steps[0].decision.prompt
+    assert any(m.role == "assistant" and "keep my speed" in m.content for m in prompt)
+
+
+@pytest.mark.slow
+def test_corrupt_reflection_is_recorded_and_not_stored(highway: Any, tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    llm = driving_llm(reflection="I am not sure what happened {oops")
+    agent = DriverAgent(llm, memory, reflector=LLMReflector(llm))
+    report = learn(agent, highway, [CRASH_SEEDS[0]], out_dir=tmp_path / "out", max_steps=MAX_STEPS)
+    (entry,) = read_learning_log(tmp_path / "out")
+    assert entry == report.episodes[0]
+    assert entry.outcome is EpisodeOutcome.COLLISION
+    assert entry.added == []
+    assert [r.reason for r in entry.rejected] == ["unparsed"]
+    assert "oops" in entry.rejected[0].raw_text
+    assert len(memory) == 0
+    reflection_requests = [s for _, s in llm.requests if s is not None and s.json_schema]
+    assert len(reflection_requests) == 2  # the answer and one re-ask
+
+
+@pytest.mark.slow
+def test_staged_mode_leaves_the_agents_memory_alone(highway: Any, tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    staged = FaissMemoryStore(path=tmp_path / "staged")
+    agent = teacher_agent(memory)
+    report = learn(
+        agent,
+        highway,
+        [CLEAN_SEEDS[0], CRASH_SEEDS[0]],
+        mode="staged",
+        staged=staged,
+        max_steps=MAX_STEPS,
+    )
+    assert len(memory) == 0
+    assert len(staged) == sum(len(e.added) for e in report.episodes) > 0
+    assert all(e.mode == "staged" for e in report.episodes)
+    assert report.episodes[-1].memory_size == len(staged)
+
+
+@pytest.mark.slow
+def test_approval_callback_declines_memories(highway: Any, tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    asked: list[tuple[ExperienceKind, int | None]] = []
+
+    def approve(exp: Experience, episode: EpisodeResult) -> bool:
+        asked.append((exp.kind, exp.provenance.frame))
+        assert episode.seed == CLEAN_SEEDS[0]
+        return exp.provenance.frame == 0
+
+    report = learn(
+        teacher_agent(memory),
+        highway,
+        [CLEAN_SEEDS[0]],
+        success=SuccessSampler(every=3),
+        approve=approve,
+        max_steps=MAX_STEPS,
+    )
+    entry = report.episodes[0]
+    assert asked == [(ExperienceKind.SUCCESS, 0), (ExperienceKind.SUCCESS, 3)]
+    assert [a.frame for a in entry.added] == [0]
+    declined = [r for r in entry.rejected if r.reason == "declined"]
+    assert [r.step for r in declined] == [3]
+    assert len(memory) == 1
+
+
+# --------------------------------------------------------------- resuming
+
+
+def test_rerun_skips_logged_seeds(tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    llm = driving_llm()
+    agent = DriverAgent(llm, memory, reflector=LLMReflector(llm))
+    env = TinyEnvironment(decisions=10)
+    first = learn(agent, env, [0, 1], out_dir=tmp_path / "out")
+    requests = len(llm.requests)
+    second = learn(agent, env, [0, 1, 2], out_dir=tmp_path / "out")
+    assert second.resumed == [0, 1]
+    assert second.episodes[:2] == first.episodes
+    assert [e.seed for e in read_learning_log(tmp_path / "out")] == [0, 1, 2]
+    # Only seed 2 was driven the second time.
+    assert len(llm.requests) - requests == second.episodes[2].decisions
+    ids = stored_ids(memory)
+    assert len(ids) == len(set(ids))
+
+
+def test_resume_refuses_another_mode(tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    llm = driving_llm()
+    agent = DriverAgent(llm, memory, reflector=LLMReflector(llm))
+    learn(agent, TinyEnvironment(), [1], out_dir=tmp_path / "out")
+    with pytest.raises(ConfigError, match="live learning run"):
+        learn(
+            agent,
+            TinyEnvironment(),
+            [2],
+            mode="staged",
+            staged=FaissMemoryStore(),
+            out_dir=tmp_path / "out",
+        )
+
+
+def test_partial_last_log_line_is_dropped(tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    agent = DriverAgent(driving_llm(), memory, reflector=None)
+    learn(agent, TinyEnvironment(), [1], reflect=False, out_dir=tmp_path / "out")
+    with open(tmp_path / "out" / LOG_NAME, "a", encoding="utf-8") as f:
+        f.write('{"seed": 2, "episode_')
+    assert [e.seed for e in read_learning_log(tmp_path / "out")] == [1]
+    learn(agent, TinyEnvironment(), [1, 2], reflect=False, out_dir=tmp_path / "out")
+    assert [e.seed for e in read_learning_log(tmp_path / "out")] == [1, 2]
+
+
+def test_a_second_run_on_the_same_folder_is_refused(tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    agent = DriverAgent(driving_llm(), memory)
+    seen: list[str] = []
+
+    def nested(entry: LearningEpisode) -> None:
+        with pytest.raises(ConfigError, match="another learning run"):
+            learn(agent, TinyEnvironment(), [9], reflect=False, out_dir=tmp_path / "out")
+        seen.append("refused")
+
+    learn(agent, TinyEnvironment(), [1], reflect=False, out_dir=tmp_path / "out", on_episode=nested)
+    assert seen == ["refused"]
+
+
+_WORKER = textwrap.dedent(
+    """
+    import os, sys
+    from pathlib import Path
+    from dilu.agent import DriverAgent
+    from dilu.envs.highway import HighwayEnvironment
+    from dilu.learning import learn
+    from dilu.memory.faiss_store import FaissMemoryStore
+    from dilu.reflect.success import SuccessSampler
+    from dilu.reflect.teacher_reflector import TeacherReflector
+    from dilu.testing import ScriptedLLM
+    import test_learning as t
+
+    root, seeds, die_after_save = Path(sys.argv[1]), sys.argv[2], int(sys.argv[3])
+    memory = FaissMemoryStore(path=root / "memory")
+    saves = 0
+    real_save = memory.save
+
+    def save(*args, **kwargs):
+        # Dies right after the store is saved and before the log line is written:
+        # the window a careless loop would lose or repeat an episode in.
+        global saves
+        real_save(*args, **kwargs)
+        saves += 1
+        if saves == die_after_save:
+            os._exit(3)
+
+    memory.save = save
+    agent = DriverAgent(t.driving_llm(), memory, reflector=TeacherReflector())
+    env = HighwayEnvironment(t.LIGHT)
+    learn(agent, env, [int(s) for s in seeds.split(",")], out_dir=root / "out",
+          success=SuccessSampler(every=3), max_steps=t.MAX_STEPS)
+    print("finished", flush=True)
+    """
+)
+
+
+def _worker(tmp_path: Path, seeds: list[int], die_after_save: int = 0) -> subprocess.Popen[str]:
+    script = tmp_path / "worker.py"
+    script.write_text(_WORKER, encoding="utf-8")
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(SRC), str(Path(__file__).parent)]),
+    }
+    return subprocess.Popen(
+        [
+            sys.executable,
+            str(script),
+            str(tmp_path),
+            ",".join(map(str, seeds)),
+            str(die_after_save),
+        ],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
+
+
+def _check_consistent(tmp_path: Path, seeds: list[int]) -> list[LearningEpisode]:
+    entries = read_learning_log(tmp_path / "out")
+    assert sorted(e.seed for e in entries) == sorted(seeds)
+    memory = FaissMemoryStore.open(tmp_path / "memory")
+    ids = stored_ids(memory)
+    assert len(ids) == len(set(ids)), "an experience was stored twice"
+    assert set(ids) == {a.id for e in entries for a in e.added}, "store and log disagree"
+    assert not (tmp_path / "out" / "pending.json").exists()
+    return entries
+
+
+SEEDS = [CLEAN_SEEDS[0], CRASH_SEEDS[0], CLEAN_SEEDS[1], CRASH_SEEDS[1]]
+
+
+@pytest.mark.slow
+def test_killed_between_store_save_and_log_resumes_without_loss(tmp_path: Path) -> None:
+    proc = _worker(tmp_path, SEEDS, die_after_save=2)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 3, out
+    logged = read_learning_log(tmp_path / "out")
+    assert [e.seed for e in logged] == SEEDS[:1]
+    pending = json.loads((tmp_path / "out" / "pending.json").read_text())
+    assert pending["entry"]["seed"] == SEEDS[1]
+
+    proc = _worker(tmp_path, SEEDS)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    entries = _check_consistent(tmp_path, SEEDS)
+    # The interrupted episode was completed from its pending record, not driven again.
+    assert entries[1].episode_id == pending["entry"]["episode_id"]
+    assert [a.id for a in entries[1].added] == [e["id"] for e in pending["experiences"]]
+
+
+@pytest.mark.slow
+def test_killed_mid_loop_resumes_without_loss_or_repeats(tmp_path: Path) -> None:
+    proc = _worker(tmp_path, SEEDS)
+    log = tmp_path / "out" / LOG_NAME
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if log.exists() and log.read_text().count("\n") >= 1:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "the worker finished before it could be killed"
+    proc.send_signal(signal.SIGKILL)
+    proc.communicate(timeout=30)
+    before = read_learning_log(tmp_path / "out")
+    assert 1 <= len(before) < len(SEEDS)
+
+    proc = _worker(tmp_path, SEEDS)
+    out, _ = proc.communicate(timeout=120)
+    assert proc.returncode == 0, out
+    entries = _check_consistent(tmp_path, SEEDS)
+    assert entries[: len(before)] == before
+    counts = Counter(e.seed for e in entries)
+    assert set(counts.values()) == {1}
+
+
+# ------------------------------------------------------------- arguments
+
+
+def _agent(**kwargs: Any) -> DriverAgent:
+    llm = driving_llm()
+    kwargs.setdefault("reflector", LLMReflector(llm))
+    memory = kwargs.pop("memory", FaissMemoryStore())
+    return DriverAgent(llm, memory, **kwargs)
+
+
+@pytest.mark.parametrize(
+    ("agent_kwargs", "learn_kwargs", "message"),
+    [
+        ({}, {"seeds": [1, 2, 1]}, "more than once"),
+        ({"memory": None}, {}, "has none"),
+        ({}, {"mode": "staged"}, "staged mode needs"),
+        ({}, {"staged": FaissMemoryStore()}, "mode='staged'"),
+        ({"reflector": None}, {}, "needs a reflector"),
+        ({}, {"mode": "later"}, "'live' or 'staged'"),
+    ],
+)
+def test_bad_arguments(
+    agent_kwargs: dict[str, Any], learn_kwargs: dict[str, Any], message: str
+) -> None:
+    seeds = learn_kwargs.pop("seeds", [1])
+    with pytest.raises(ConfigError, match=message):
+        learn(_agent(**agent_kwargs), TinyEnvironment(), seeds, **learn_kwargs)
+
+
+def test_staged_store_must_differ_from_the_agents() -> None:
+    agent = _agent()
+    with pytest.raises(ConfigError, match="own memory"):
+        learn(agent, TinyEnvironment(), [1], mode="staged", staged=agent.memory)
+
+
+def test_learning_on_evaluation_seeds_warns(caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level("WARNING", logger="dilu.learning"):
+        learn(_agent(), TinyEnvironment(), [PROTOCOL_SEEDS[0]], reflect=False)
+    assert "evaluation seeds" in caplog.text
+
+
+def test_experience_ids_are_deterministic() -> None:
+    a = experience_id("run", 5, ExperienceKind.SUCCESS, 3, 0)
+    assert a == experience_id("run", 5, ExperienceKind.SUCCESS, 3, 0)
+    assert len(a) == 32
+    assert (
+        len(
+            {
+                a,
+                experience_id("run", 5, ExperienceKind.SUCCESS, 3, 1),
+                experience_id("run", 6, ExperienceKind.SUCCESS, 3, 0),
+                experience_id("run", 5, ExperienceKind.CORRECTION, 3, 0),
+                experience_id("other", 5, ExperienceKind.SUCCESS, 3, 0),
+            }
+        )
+        == 5
+    )
+
+
+def test_plot_learning_writes_a_png(tmp_path: Path) -> None:
+    pytest.importorskip("matplotlib")
+    report = learn(_agent(), TinyEnvironment(), [0, 1, 2], reflect=False)
+    path = plot_learning(report.episodes, tmp_path / "plot" / "learning.png")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ConfigError):
+        plot_learning([], tmp_path / "empty.png")
