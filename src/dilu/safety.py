@@ -7,12 +7,12 @@ from typing import TYPE_CHECKING
 
 from pydantic import BaseModel, ConfigDict
 
-from dilu.types import Action, Scene
+from dilu.types import Action, EpisodeResult, Experience, ExperienceKind, Provenance, Scene
 
 if TYPE_CHECKING:
     from dilu.reflect.teacher import TeacherDriver
 
-__all__ = ["SafetyGuard", "Veto"]
+__all__ = ["SafetyGuard", "Veto", "veto_corrections"]
 
 
 class Veto(BaseModel):
@@ -67,3 +67,42 @@ def _margin(judge: TeacherDriver, scene: Scene, action: Action) -> tuple[bool, f
     ttc = a.min_ttc_s if a.min_ttc_s is not None else math.inf
     gap = a.min_gap_m if a.min_gap_m is not None else math.inf
     return (a.safe, ttc, gap)
+
+
+def veto_corrections(episode: EpisodeResult, judge: TeacherDriver | None = None) -> list[Experience]:
+    """Turn the vetoed decisions of ``episode`` into correction experiences.
+
+    Each keeps the scenario the agent saw as its key, the action the guard put in
+    place as its decision, and reasoning written by ``judge`` for that action, so
+    the LLM can learn what the guard had to fix.
+    """
+    if judge is None:
+        from dilu.reflect.teacher import TeacherDriver
+
+        judge = TeacherDriver()
+    corrections = []
+    for step in episode.steps:
+        d = step.decision
+        if not d.vetoed or d.scenario is None or d.proposed_action is None:
+            continue
+        corrections.append(
+            Experience(
+                key=d.scenario.key,
+                scenario=d.scenario.description,
+                actions=d.scenario.actions,
+                reasoning=judge.explain(step.scene, d.action),
+                action=d.action,
+                kind=ExperienceKind.CORRECTION,
+                scene=step.scene,
+                lesson=f"Do not {d.proposed_action.name} here: {d.veto_reason}.",
+                provenance=Provenance(
+                    source="safety-veto",
+                    episode_id=episode.episode_id,
+                    seed=episode.seed,
+                    frame=step.step,
+                    setting=episode.setting,
+                    model="teacher",
+                ),
+            )
+        )
+    return corrections
