@@ -50,7 +50,12 @@ nav:
       - Memory store: interfaces/memory.md
       - Descriptor: interfaces/descriptor.md
       - Environment, decoder, reflector: interfaces/others.md
+  - Guides:
+      - The embedded LLM: embedded-llm.md
+      - Memory from trajectories: trajectories.md
   - Examples: examples.md
   - Command line: cli.md
-  - Evaluation protocol: protocol.md
+  - Evaluation:
+      - Protocol: protocol.md
+      - Evaluating drivers: evaluation.md
   - API reference: api.md

@@ -66,7 +66,10 @@ def teacher_scenes(seeds, every, limit):
     return kept
 
 
-def teacher_memory(every):
+def teacher_experiences(every, cache=None):
+    """Teacher experiences from `MEMORY_SEEDS`, cached in ``cache`` (JSONL) when given."""
+    if cache is not None and cache.exists():
+        return [Experience.model_validate_json(line) for line in cache.read_text().splitlines()]
     descriptor = HighwayDescriptor()
     teacher = TeacherDriver()
     experiences = []
@@ -75,6 +78,7 @@ def teacher_memory(every):
         text = descriptor.describe(scene)
         experiences.append(
             Experience(
+                id=f"teacher-{seed}-{step:02d}",
                 key=text.key,
                 scenario=text.description,
                 actions=text.actions,
@@ -85,6 +89,12 @@ def teacher_memory(every):
                 provenance=Provenance(source="teacher", seed=seed, frame=step, setting=SETTING),
             )
         )
+    if cache is not None:
+        cache.write_text("".join(e.model_dump_json() + "\n" for e in experiences))
+    return experiences
+
+
+def teacher_memory(experiences):
     store = FaissMemoryStore()
     store.add(experiences)
     return store
@@ -134,11 +144,16 @@ def main(argv=None):
     ap.add_argument("--max-tokens", type=int, default=160)
     ap.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: all)")
     ap.add_argument("--out", type=Path, default=Path("/tmp/logs/model_choice.json"))
+    ap.add_argument("--memory-cache", type=Path, default=None, help="JSONL of teacher memories")
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
     scenes = teacher_scenes(SCENE_SEEDS, args.every, args.scenes)
-    memory = teacher_memory(args.every) if args.few_shot else None
+    memory = (
+        teacher_memory(teacher_experiences(args.every, args.memory_cache))
+        if args.few_shot
+        else None
+    )
     print(
         f"{len(scenes)} scenes, {len(memory) if memory else 0} memories "
         f"({time.perf_counter() - t0:.0f} s)",

@@ -100,5 +100,5 @@ if __name__ == "__main__":
     print(f"{len(store)} experiences in the store")
     for step in result.steps:
         recalled = zip(step.decision.recalled_ids, step.decision.recalled_scores, strict=True)
-        shown = ", ".join(f"{i[:8]} ({score:.2f})" for i, score in recalled)
+        shown = ", ".join(f"{i} ({score:.2f})" for i, score in recalled)
         print(f"step {step.step}: recalled {shown}")

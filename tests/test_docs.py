@@ -78,17 +78,25 @@ def test_docstrings_pass_the_linter() -> None:
     assert proc.returncode == 0, proc.stdout + proc.stderr
 
 
+def _command_paths(hook: ModuleType, parser: Any, prefix: str = "") -> list[str]:
+    paths = []
+    for name, sub in hook.sub_commands(parser).items():
+        path = f"{prefix}{name}"
+        paths += [path, *_command_paths(hook, sub, path + " ")]
+    return paths
+
+
 def test_cli_reference_covers_every_command() -> None:
     from dilu.cli import build_parser
 
     hook = _hook()
     page = (DOCS / "cli.md").read_text(encoding="utf-8")
-    marked = re.findall(r"<!--\s*dilu-help:\s*([\w-]+)\s*-->", page)
-    commands = list(hook.sub_commands(build_parser()))
+    marked = re.findall(r"<!--\s*dilu-help:\s*([\w -]+?)\s*-->", page)
+    commands = _command_paths(hook, build_parser())
     assert commands, "dilu has no sub-commands"
     assert sorted(marked) == sorted(commands), "docs/cli.md needs one dilu-help marker per command"
     for command in commands:
-        assert f"## dilu {command}\n" in page, f"docs/cli.md has no section for dilu {command}"
+        assert re.search(rf"^#+ dilu {command}$", page, re.MULTILINE), f"no section for {command}"
 
 
 def test_cli_help_hook_renders_real_help_and_rejects_unknown_commands() -> None:
@@ -97,8 +105,12 @@ def test_cli_help_hook_renders_real_help_and_rejects_unknown_commands() -> None:
     assert page.startswith("before\n```text\nusage: dilu drive")
     assert "--max-steps" in page and page.endswith("```\nafter")
     assert max(len(line) for line in page.splitlines()) <= 88
+    nested = hook.on_page_markdown("<!-- dilu-help: memory init -->")
+    assert nested.startswith("```text\nusage: dilu memory init")
     with pytest.raises(KeyError, match="no 'fly' command"):
         hook.on_page_markdown("<!-- dilu-help: fly -->")
+    with pytest.raises(KeyError, match="'dilu drive' has no 'fly' command"):
+        hook.on_page_markdown("<!-- dilu-help: drive fly -->")
 
 
 def test_pages_link_only_to_pages_that_exist() -> None:

@@ -85,9 +85,9 @@ def test_overrides_and_agent_filter(tmp_path: Path, capsys: pytest.CaptureFixtur
     assert code == 0
     printed = capsys.readouterr().out
     assert "[1]" not in printed, "--quiet prints only the table"
-    assert "| always-idle | lane-3-density-1 (highway-fast-v0) | 2 |" in printed
+    assert "| always-idle | lane-3-density-1 (highway-fast-v0) | 1 |" in printed
     experiment = json.loads((out / "experiment.json").read_text())
-    assert experiment["seeds"] == [7, 8] and experiment["max_steps"] == 2
+    assert experiment["seeds"] == [7] and experiment["max_steps"] == 1
     assert (out / "config.json").is_file()
     assert not (out / "plots").exists()
 

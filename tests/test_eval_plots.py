@@ -85,5 +85,7 @@ def test_save_plots_writes_png_and_svg(tmp_path: Path) -> None:
             assert b"<svg" in data[:2000]
 
 
-def test_plots_of_an_empty_report(tmp_path: Path) -> None:
-    assert len(save_plots(EvaluationReport(), tmp_path)) == 4
+def test_plots_of_an_empty_report() -> None:
+    empty = EvaluationReport()
+    assert plot_success_steps(empty).get_axes()[0].get_title() == "(no episodes)"
+    assert plot_success_rate(empty).get_axes()[0].patches == []

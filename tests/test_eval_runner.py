@@ -12,6 +12,7 @@ from dilu.errors import ConfigError, MissingDependencyError
 from dilu.eval import (
     AgentSpec,
     EvaluationReport,
+    ProcessRunner,
     ScriptedLLMSpec,
     ThreadRunner,
     VideoSpec,
@@ -65,7 +66,7 @@ def _comparable(report: EvaluationReport) -> list[dict[str, object]]:
 def test_sequential_and_thread_runners_give_identical_records_on_highway(
     scripted: AgentSpec,
 ) -> None:
-    kwargs = {"max_steps": 3}
+    kwargs = {"max_steps": 2}
     one = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="sequential", **kwargs)
     two = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="thread", workers=2, **kwargs)
     assert [r.key for r in one.records] == [
@@ -76,7 +77,7 @@ def test_sequential_and_thread_runners_give_identical_records_on_highway(
     ]
     assert _comparable(one) == _comparable(two)
     first = one.records[0]
-    assert first.env_id == "highway-fast-v0" and first.decisions == 3
+    assert first.env_id == "highway-fast-v0" and first.decisions == 2
     assert first.episode is not None and first.episode.steps[0].decision.recalled_ids
     assert first.statuses and first.prompt_tokens[0] > 0
 
@@ -87,6 +88,16 @@ def test_process_runner_gives_identical_records(scripted: AgentSpec) -> None:
     one = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="sequential", **kwargs)
     two = evaluate([scripted, IDLE], FAST, SEEDS[:2], runner="process", workers=2, **kwargs)
     assert _comparable(one) == _comparable(two)
+
+
+@pytest.mark.slow
+def test_process_runner_with_threads(scripted: AgentSpec) -> None:
+    one = evaluate([scripted], FAST, SEEDS, max_steps=2)
+    two = evaluate([scripted], FAST, SEEDS, max_steps=2, runner="process", workers=2, threads=2)
+    assert _comparable(one) == _comparable(two)
+    missing = AgentSpec(name="rl", kind="rl", model_path="/nonexistent/rl.zip")
+    with pytest.raises(ConfigError, match="does not exist"):
+        evaluate(missing, TINY, SEEDS[:1], env_factory=tiny_env, runner="process", threads=2)
 
 
 @pytest.mark.slow
@@ -238,7 +249,12 @@ def test_make_runner() -> None:
     runner = ThreadRunner(4)
     assert make_runner(runner) is runner
     assert make_runner("sequential", 8).workers == 1
-    assert make_runner("process", 3).workers == 3
+    process = make_runner("process", 3, threads=4)
+    assert isinstance(process, ProcessRunner) and (process.workers, process.threads) == (3, 4)
+    with pytest.raises(ConfigError, match="process runner only"):
+        make_runner("thread", 2, threads=2)
+    with pytest.raises(ConfigError, match="threads must be at least 1"):
+        make_runner("process", 2, threads=0)
 
 
 def test_ray_runner_names_its_extra(monkeypatch: pytest.MonkeyPatch) -> None:

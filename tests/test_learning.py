@@ -17,6 +17,7 @@ from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS, HighwaySetting
 from dilu.errors import ConfigError
 from dilu.learning import (
+    EPISODES_DIR,
     LOG_NAME,
     LearningEpisode,
     experience_id,
@@ -238,6 +239,12 @@ def test_memory_grows_with_the_right_kinds(highway: Any, tmp_path: Path) -> None
     reopened = FaissMemoryStore.open(tmp_path / "memory")
     assert stored_ids(reopened) == ids
     assert read_learning_log(tmp_path / "out") == report.episodes
+    # Each episode's full record is kept beside the log for auditing.
+    for entry in report.episodes:
+        record = tmp_path / "out" / EPISODES_DIR / f"seed-{entry.seed}.json"
+        episode = EpisodeResult.model_validate_json(record.read_bytes())
+        assert episode.episode_id == entry.episode_id
+        assert len(episode.steps) == entry.decisions
 
 
 @pytest.mark.slow
@@ -494,6 +501,26 @@ def test_killed_mid_loop_resumes_without_loss_or_repeats(tmp_path: Path) -> None
     assert set(counts.values()) == {1}
 
 
+class _BrokenRoad(TinyEnvironment):
+    """Fails on its third step, as a simulator bug would."""
+
+    def step(self, action: Action) -> Any:
+        if self._scene is not None and self._scene.step == 2:
+            raise RuntimeError("the simulator fell over")
+        return super().step(action)
+
+
+def test_an_episode_that_errors_is_logged_and_teaches_nothing(tmp_path: Path) -> None:
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    report = learn(_agent(memory=memory), _BrokenRoad(), [1], out_dir=tmp_path / "out")
+    (entry,) = report.episodes
+    assert entry.outcome is EpisodeOutcome.ERROR
+    assert entry.error is not None and "fell over" in entry.error
+    assert (entry.added, entry.rejected) == ([], [])
+    assert len(memory) == 0
+    assert read_learning_log(tmp_path / "out") == [entry]
+
+
 # ------------------------------------------------------------- arguments
 
 
@@ -560,3 +587,93 @@ def test_plot_learning_writes_a_png(tmp_path: Path) -> None:
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ConfigError):
         plot_learning([], tmp_path / "empty.png")
+
+
+# ------------------------------------------------------------------ the CLI
+
+
+def _cli_args(server: Any, tmp_path: Path, *extra: str) -> list[str]:
+    return [
+        "learn", "--llm", "openai", "--base-url", server.base_url, "--model", "fake-model",
+        "--setting", "lane-3-density-2", "--env-id", "highway-fast-v0", "--max-steps", "3",
+        "--memory", str(tmp_path / "memory"), "--out", str(tmp_path / "out"),
+        "--reflector", "teacher", "--success-every", "2", "--quiet", "--timeout", "5",
+        *extra,
+    ]  # fmt: skip
+
+
+@pytest.mark.slow
+def test_cli_grows_a_new_store_from_the_seeds_and_resumes(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from dilu.cli import main
+    from dilu.testing.openai_server import FakeOpenAIServer
+
+    reply = "The lane ahead is clear enough, I keep my speed.\nFinal decision: 1"
+    with FakeOpenAIServer(reply=reply) as server:
+        args = _cli_args(server, tmp_path, "--seeds", "101", "102")
+        assert main(args) == 0
+        first = capsys.readouterr().out
+        assert "created" in first and "seed 101:" in first and "seed 102:" in first
+        requests = len(server.requests)
+        assert main(args) == 0
+        assert "resumed: 2 seeds" in capsys.readouterr().out
+        assert len(server.requests) == requests, "a resumed run drove a logged seed again"
+        other = [a if a != str(tmp_path / "memory") else str(tmp_path / "other") for a in args]
+        assert main(other) == 2
+        assert "Resume with the same stores" in capsys.readouterr().err
+    entries = read_learning_log(tmp_path / "out")
+    assert [e.seed for e in entries] == [101, 102]
+    memory = FaissMemoryStore.open(tmp_path / "memory")
+    kinds = Counter(e.kind for e in memory)
+    assert kinds[ExperienceKind.SEED] == 5
+    assert len(memory) == 5 + len({a.id for e in entries for a in e.added})
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["episodes"] == 2 and summary["memory_size"] == len(memory)
+    config = json.loads((tmp_path / "out" / "config.json").read_text())
+    assert config["reflector"] == "teacher" and config["mode"] == "live"
+    if (tmp_path / "out" / "learning.png").exists():
+        assert (tmp_path / "out" / "learning.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.slow
+def test_cli_staged_mode_writes_the_staged_store_only(tmp_path: Path) -> None:
+    from dilu.cli import main
+    from dilu.testing.openai_server import FakeOpenAIServer
+
+    reply = "The lane ahead is clear enough, I keep my speed.\nFinal decision: 1"
+    with FakeOpenAIServer(reply=reply) as server:
+        args = _cli_args(
+            server, tmp_path, "--seeds", "101", "--mode", "staged",
+            "--staged-out", str(tmp_path / "staged"),
+        )  # fmt: skip
+        assert main(args) == 0
+    assert len(FaissMemoryStore.open(tmp_path / "memory")) == 5
+    staged = FaissMemoryStore.open(tmp_path / "staged")
+    (entry,) = read_learning_log(tmp_path / "out")
+    assert len(staged) == len(entry.added)
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        (["--seeds", str(PROTOCOL_SEEDS[0])], "evaluation seeds"),
+        (["--seed-range", "5", "5"], "is empty"),
+        (["--seeds", "1", "--mode", "staged"], "--staged-out"),
+        (["--seeds", "1", "--staged-out", "x"], "only used with --mode staged"),
+        (["--seeds", "1", "--llm-threads", "1"], "--llm-threads"),
+        (["--seeds", "1", "--max-steps", "0"], "--max-steps"),
+    ],
+)
+def test_cli_bad_arguments(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], extra: list[str], message: str
+) -> None:
+    from dilu.cli import main
+
+    args = [
+        "learn", "--llm", "openai", "--model", "m", "--memory", str(tmp_path / "memory"),
+        "--out", str(tmp_path / "out"), *extra,
+    ]  # fmt: skip
+    assert main(args) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "memory").exists(), "a refused run must not create the store"

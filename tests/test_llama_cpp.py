@@ -139,10 +139,10 @@ def test_choice_grammar_allows_exactly_the_choices_and_escapes_them() -> None:
 
 
 def test_missing_llama_cpp_names_the_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    path = _gguf(tmp_path / "m.gguf")
     monkeypatch.setitem(sys.modules, "llama_cpp", None)
-    client = LlamaCppClient(_gguf(tmp_path / "m.gguf"))
     with pytest.raises(MissingDependencyError, match=r"llama-cpp-python.*dilu\[llama\]"):
-        client.complete([Message(role="user", content="hi")])
+        LlamaCppClient(path)
 
 
 @pytest.mark.parametrize(
@@ -157,7 +157,7 @@ def test_missing_llama_cpp_names_the_extra(tmp_path: Path, monkeypatch: pytest.M
 )
 def test_bad_settings_are_refused(tmp_path: Path, kwargs: dict[str, float], message: str) -> None:
     with pytest.raises(ConfigError, match=message):
-        LlamaCppClient(_gguf(tmp_path / "m.gguf"), **kwargs)  # type: ignore[arg-type]
+        LlamaCppClient(_gguf(tmp_path / "m.gguf"), preload=False, **kwargs)  # type: ignore[arg-type]
 
 
 def test_missing_model_file_fails_in_the_constructor(tmp_path: Path) -> None:
@@ -169,7 +169,7 @@ def test_missing_model_file_fails_in_the_constructor(tmp_path: Path) -> None:
 def test_corrupt_model_file_gives_model_file_error(tmp_path: Path) -> None:
     path = _gguf(tmp_path / "corrupt.gguf", body=b"\x00" * 4096)
     with pytest.raises(ModelFileError, match="could not load"):
-        LlamaCppClient(path, preload=True)
+        LlamaCppClient(path)
 
 
 # -- the real model -----------------------------------------------------------
@@ -190,7 +190,7 @@ def _ask(question: str = QUESTION) -> list[Message]:
 def test_threads_default_to_every_core() -> None:
     import os
 
-    llm = LlamaCppClient()
+    llm = LlamaCppClient(preload=False)
     assert llm.n_threads == os.cpu_count()
     assert llm.model_name == "SmolLM2-135M-Instruct.Q4_1"
 
@@ -331,9 +331,8 @@ def test_plain_template_is_documented_form() -> None:
 
 @needs_model
 def test_unknown_chat_format_is_refused_with_the_options() -> None:
-    odd = LlamaCppClient(chat_format="no-such-format")
     with pytest.raises(ConfigError, match="chatml"):
-        odd.complete(_ask())
+        LlamaCppClient(chat_format="no-such-format")
 
 
 @needs_model

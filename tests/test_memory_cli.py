@@ -88,7 +88,8 @@ def test_merge_stores(tmp_path, capsys):
     code, out, err = run(capsys, "merge", c, a, b)
     assert code == 0 and "0 -> 9" in out and "read 5 experiences" in err
     merged = FaissMemoryStore.open(c)
-    assert merged.stats().kinds.get("seed") == 5 and len(merged) == 9
+    expected = FaissMemoryStore.open(a).ids() + FaissMemoryStore.open(b).ids()
+    assert merged.ids() == expected
     code, _, err = run(capsys, "merge", a, a)
     assert code == 2 and "into itself" in err
 

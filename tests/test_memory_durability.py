@@ -14,18 +14,18 @@ from pathlib import Path
 import pytest
 
 from dilu.errors import MemoryCorruptError, MemoryStoreError
-from dilu.memory import faiss_store
+from dilu.memory import faiss_layout
 from dilu.memory.embedders import HashingEmbedder
 from dilu.memory.faiss_store import MANIFEST_NAME, SAVE_STAGES, FaissMemoryStore
 from dilu.testing.memory_checks import sample_experiences
 
-SRC = str(Path(faiss_store.__file__).resolve().parents[2])
+SRC = str(Path(faiss_layout.__file__).resolve().parents[2])
 
 # The child opens the saved state A, changes it into state B, and saves, pausing forever
 # at the named stage (or looping saves of A and B when the stage is "loop").
 CHILD = r"""
 import sys, time
-from dilu.memory import faiss_store
+from dilu.memory import faiss_layout
 from dilu.memory.embedders import HashingEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.testing.memory_checks import sample_experiences
@@ -49,7 +49,7 @@ if stage == "loop":
         store.save()
         store.add(extra)
         store.save()
-faiss_store._checkpoint = pause
+faiss_layout._checkpoint = pause
 store.save()
 print("DONE", flush=True)
 time.sleep(120)
@@ -154,7 +154,7 @@ def test_a_full_disk_during_save_keeps_the_previous_state(tmp_path, monkeypatch,
         if s == stage:
             raise OSError(errno.ENOSPC, "No space left on device")
 
-    monkeypatch.setattr(faiss_store, "_checkpoint", full)
+    monkeypatch.setattr(faiss_layout, "_checkpoint", full)
     with pytest.raises(MemoryStoreError, match="No space left on device.*previously saved state"):
         store.save()
     monkeypatch.undo()

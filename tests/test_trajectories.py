@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import argparse
 import csv
+import re
 import subprocess
 import sys
 from collections import Counter
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -21,6 +23,7 @@ from dilu.trajectories import (
     ImportOptions,
     LLMExplainer,
     ObservedDecisionExplainer,
+    ReadProgress,
     RecordingMeta,
     TracksFile,
     TracksIndex,
@@ -37,7 +40,15 @@ from dilu.trajectories.synthetic import (
     synthetic_rows,
     write_synthetic_recording,
 )
-from dilu.types import Action, ExperienceKind, ScenarioText, Scene, VehicleState
+from dilu.types import (
+    Action,
+    ExperienceKind,
+    GenerationSettings,
+    Message,
+    ScenarioText,
+    Scene,
+    VehicleState,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -199,18 +210,21 @@ def test_frames_are_the_same_whatever_the_file_order(
     recording_dir: Path, frame_sorted_dir: Path
 ) -> None:
     wanted = [1, 26, 151, 300]
+    events: list[ReadProgress] = []
     a = TracksFile(recording_dir / "01_tracks.csv", chunk_rows=100)
-    b = TracksFile(frame_sorted_dir / "01_tracks.csv", chunk_rows=100)
+    b = TracksFile(frame_sorted_dir / "01_tracks.csv", chunk_rows=100, progress=events.append)
     # max_frames=2 forces two passes over the track-sorted file.
     by_track = list(a.frames(wanted, frame_sorted=False, max_frames=2))
     by_frame = list(b.frames(wanted, frame_sorted=True))
     assert [f for f, _ in by_track] == [f for f, _ in by_frame] == wanted
     for (_, rows_a), (_, rows_b) in zip(by_track, by_frame, strict=True):
         assert sorted(rows_a) == sorted(rows_b)
+    # A frame-sorted file is read only up to the last wanted frame.
+    assert events[-1].rows < len(synthetic_rows())
 
 
 def test_reading_streams_in_chunks_with_progress(recording_dir: Path) -> None:
-    events = []
+    events: list[ReadProgress] = []
     tracks = TracksFile(recording_dir / "01_tracks.csv", chunk_rows=500, progress=events.append)
     sizes = [len(chunk) for chunk in tracks.chunks("scan")]
     assert max(sizes) == 500 and sum(sizes) == len(synthetic_rows())
@@ -310,6 +324,22 @@ def test_teacher_explains_each_observed_decision(recording_dir: Path) -> None:
         assert e.provenance.model == "teacher"
         assert e.reasoning.strip().splitlines()[-1] == f"Final decision: {e.action.value}"
     assert importer.report.authors == Counter({"teacher": 10})
+
+
+def test_an_llm_can_write_the_reasoning(recording_dir: Path) -> None:
+    def answer(messages: Sequence[Message], _: GenerationSettings | None) -> str:
+        decision = re.search(r"The driver's decision: (\d)", messages[-1].content)
+        assert decision is not None
+        return f"I check the gaps around me.\nFinal decision: {decision.group(1)}"
+
+    llm = ScriptedLLM(answer, model="tiny-llm")
+    importer = TrajectoryImporter(
+        ImportOptions(limit=5), explainer=LLMExplainer(llm, fallback=EchoExplainer())
+    )
+    experiences = list(importer.experiences(find_recordings(recording_dir)))
+    assert len(experiences) == len(llm.requests) == 5
+    assert {e.provenance.model for e in experiences} == {"tiny-llm"}
+    assert all(e.reasoning.endswith(f"Final decision: {e.action.value}") for e in experiences)
 
 
 def test_llm_explainer_keeps_the_observed_decision() -> None:

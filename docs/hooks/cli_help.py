@@ -1,7 +1,7 @@
 """mkdocs hook that puts the real ``dilu COMMAND --help`` text into the docs at build time.
 
-A page writes ``<!-- dilu-help: drive -->`` (or ``<!-- dilu-help -->`` for the top-level
-command) where the help belongs; the hook replaces the marker with the parser's own help,
+A page writes ``<!-- dilu-help: drive -->`` (``<!-- dilu-help: memory init -->`` for a
+nested command, ``<!-- dilu-help -->`` for ``dilu`` itself) where the help belongs; the hook replaces the marker with the parser's own help,
 so the CLI reference can never drift from the code. A marker naming a command that does
 not exist fails the build.
 """
@@ -17,7 +17,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-_MARKER = re.compile(r"<!--\s*dilu-help(?::\s*([\w-]+))?\s*-->")
+_MARKER = re.compile(r"<!--\s*dilu-help(?::\s*([\w -]+?))?\s*-->")
 _WIDTH = "88"
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[2] / "src"))
@@ -34,6 +34,8 @@ def sub_commands(parser: argparse.ArgumentParser) -> dict[str, argparse.Argument
 def help_text(command: str | None) -> str:
     """The help of ``dilu`` (``command=None``) or ``dilu COMMAND``, at a fixed width.
 
+    ``command`` may name a nested command, e.g. ``"memory init"``.
+
     Raises:
         KeyError: ``command`` is not a registered sub-command.
     """
@@ -43,14 +45,16 @@ def help_text(command: str | None) -> str:
     os.environ["COLUMNS"] = _WIDTH
     try:
         parser = build_parser()
-        if command is not None:
+        path = ["dilu"]
+        for word in (command or "").split():
             commands = sub_commands(parser)
-            if command not in commands:
+            if word not in commands:
                 raise KeyError(
-                    f"the docs ask for 'dilu {command} --help', but dilu has no {command!r} "
-                    f"command; it has {sorted(commands)}"
+                    f"the docs ask for 'dilu {command} --help', but '{' '.join(path)}' has no "
+                    f"{word!r} command; it has {sorted(commands)}"
                 )
-            parser = commands[command]
+            parser = commands[word]
+            path.append(word)
         out = io.StringIO()
         with contextlib.redirect_stdout(out):
             parser.print_help()

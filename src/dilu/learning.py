@@ -13,6 +13,7 @@ import hashlib
 import logging
 import os
 import secrets
+import time
 from collections import Counter
 from collections.abc import Callable, Iterator, Sequence
 from datetime import datetime, timezone
@@ -41,6 +42,7 @@ if TYPE_CHECKING:
     from dilu.envs.base import Environment
 
 __all__ = [
+    "EPISODES_DIR",
     "LOG_NAME",
     "AddedMemory",
     "Approval",
@@ -65,6 +67,8 @@ Approval = Callable[[Experience, EpisodeResult], bool]
 
 LOG_NAME = "learning.jsonl"
 """The learning log: one `LearningEpisode` per line, in the order episodes finished."""
+EPISODES_DIR = "episodes"
+"""Where the full record of each learning episode goes, one ``seed-<seed>.json`` each."""
 _RUN_NAME = "run.json"
 _PENDING_NAME = "pending.json"
 _LOCK_NAME = ".lock"
@@ -107,7 +111,7 @@ class LearningEpisode(BaseModel):
         memory_size: experiences in the store written to (the agent's in live mode,
             the staged one otherwise) after this episode.
         memory_by_kind: that store's experiences per kind.
-        wall_seconds: time to drive and reflect.
+        wall_seconds: time to drive, reflect and screen (storing excluded).
         finished_at: when the log line was written (UTC).
     """
 
@@ -182,6 +186,7 @@ def learn(
     max_steps: int | None = None,
     on_episode: Callable[[LearningEpisode], None] | None = None,
     on_step: StepCallback | None = None,
+    keep_episodes: bool = True,
 ) -> LearningReport:
     """Drive one episode per seed and turn each into memories.
 
@@ -207,6 +212,8 @@ def learn(
         max_steps: decisions per episode at most (default: the environment's length).
         on_episode: called with each log entry once it is written.
         on_step: called with each step record as the episode runs.
+        keep_episodes: with ``out_dir``, also write each episode's full record (every
+            decision, prompt and answer) to ``episodes/seed-<seed>.json`` there.
 
     Returns:
         The report of every episode, including those of earlier runs into ``out_dir``.
@@ -241,10 +248,14 @@ def learn(
                 report.resumed.append(seed)
                 report.episodes.append(done[seed])
                 continue
+            started = time.perf_counter()
             result = agent.run_episode(env, seed, max_steps=max_steps, on_step=on_step)
-            entry, candidates = _candidates(agent, result, run_id, reflect, sampler, mode)
+            entry, candidates = _candidates(agent, result, seed, run_id, reflect, sampler, mode)
             stored = _screen(candidates, result, approve, entry)
+            entry.wall_seconds = time.perf_counter() - started
             if log is not None:
+                if keep_episodes:
+                    log.write_episode(result)
                 log.write_pending(entry, stored)
             entry.added = _store(target, stored)
             _record_size(entry, target)
@@ -299,12 +310,12 @@ def _check_arguments(
 def _candidates(
     agent: DriverAgent,
     result: EpisodeResult,
+    seed: int,
     run_id: str,
     reflect: bool,
     sampler: SuccessSampler | None,
     mode: LearningMode,
 ) -> tuple[LearningEpisode, list[Experience]]:
-    seed = result.seed if result.seed is not None else -1
     entry = LearningEpisode(
         seed=seed,
         episode_id=result.episode_id,
@@ -316,6 +327,7 @@ def _candidates(
         error=result.error,
     )
     found: list[Experience] = []
+    # An episode that ended in an error teaches nothing: its last frames are not a crash.
     if result.outcome is EpisodeOutcome.ERROR:
         pass
     elif result.crashed:
@@ -332,7 +344,6 @@ def _candidates(
         e.model_copy(update={"id": experience_id(run_id, seed, e.kind, e.provenance.frame, n)})
         for n, e in enumerate(found)
     ]
-    entry.wall_seconds = result.wall_seconds
     return entry, with_ids
 
 
@@ -452,6 +463,12 @@ class _LearningLog:
 
     def entries(self) -> list[LearningEpisode]:
         return read_learning_log(self.root)
+
+    def write_episode(self, episode: EpisodeResult) -> None:
+        folder = self.root / EPISODES_DIR
+        folder.mkdir(exist_ok=True)
+        with atomic_write(folder / f"seed-{episode.seed}.json") as f:
+            f.write(episode.model_dump_json().encode())
 
     def write_pending(self, entry: LearningEpisode, experiences: list[Experience]) -> None:
         record = _Pending(entry=entry, experiences=experiences)

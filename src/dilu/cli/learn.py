@@ -1,8 +1,9 @@
-"""``dilu learn``: run learning episodes that grow a memory store, resumably, into an output folder."""
+"""``dilu learn``: learning episodes that grow a memory store, resumable from an output folder."""
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -108,6 +109,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="print only each episode's result")
     add_llm_arguments(p)
+    p.add_argument(
+        "--llm-threads",
+        type=int,
+        default=None,
+        help="CPU threads of the embedded model (default: all cores; 1 is far faster on a "
+        "machine whose cores are busy with other work)",
+    )
     p.set_defaults(func=run)
 
 
@@ -200,27 +208,28 @@ def run(args: argparse.Namespace) -> int:
     seeds = seeds_of(args)
     setting = build_setting(args)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    stores = {
+        "memory": str(Path(args.memory).resolve()),
+        "staged_out": str(Path(args.staged_out).resolve()) if args.staged_out else None,
+    }
+    _check_same_stores(out, stores)
     sampler = None
     if not args.no_success:
         sampler = SuccessSampler(
             every=args.success_every or None, on_change=not args.no_success_on_change
         )
 
+    llm = _build_llm(args)
     memory = open_or_create_store(Path(args.memory), args.embedder)
     staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
-    llm = build_llm(args)
-    agent = DriverAgent(
-        llm, memory, reflector=build_reflector(args, llm), few_shot=args.few_shot
-    )
+    agent = DriverAgent(llm, memory, reflector=build_reflector(args, llm), few_shot=args.few_shot)
     config: dict[str, Any] = {
         "command": "learn",
         "setting": setting.model_dump(mode="json"),
         "seeds": seeds,
         "max_steps": args.max_steps,
         "mode": args.mode,
-        "memory": str(Path(args.memory).resolve()),
-        "staged_out": str(Path(args.staged_out).resolve()) if args.staged_out else None,
+        **stores,
         "memory_size_at_start": len(memory),
         "few_shot": args.few_shot,
         "reflector": args.reflector,
@@ -228,9 +237,9 @@ def run(args: argparse.Namespace) -> int:
         "teacher_check": args.teacher_check,
         "success": sampler.model_dump() if sampler is not None else None,
         "agent": agent.name,
-        "llm": llm_description(args),
+        "llm": {**llm_description(args), "threads": args.llm_threads},
     }
-    _check_same_stores(out, config)
+    out.mkdir(parents=True, exist_ok=True)
     write_json(out / "config.json", config)
 
     limit = args.max_steps or setting.decisions
@@ -301,19 +310,34 @@ def run(args: argparse.Namespace) -> int:
     return 1 if any(e.outcome.value == "error" for e in report.episodes) else 0
 
 
-def _check_same_stores(out: Path, config: dict[str, Any]) -> None:
-    """Refuse to resume a run folder with other stores than it began with."""
-    import json
+def _build_llm(args: argparse.Namespace) -> LLMClient:
+    if args.llm_threads is None:
+        return build_llm(args)
+    if args.llm_threads < 1:
+        raise ConfigError(f"--llm-threads must be at least 1, got {args.llm_threads}")
+    if args.llm != "embedded":
+        raise ConfigError(
+            "--llm-threads sets the embedded model's threads; drop it with --llm openai"
+        )
+    from dilu.llm.llama_cpp import LlamaCppClient
 
+    kwargs: dict[str, Any] = {"temperature": args.temperature, "n_threads": args.llm_threads}
+    if args.max_tokens:
+        kwargs["max_tokens"] = args.max_tokens
+    return LlamaCppClient(args.model_path, **kwargs)
+
+
+def _check_same_stores(out: Path, stores: dict[str, str | None]) -> None:
+    """Refuse to resume a run folder with other stores than it began with."""
     previous_path = out / "config.json"
     if not previous_path.exists():
         return
     previous = json.loads(previous_path.read_text(encoding="utf-8"))
-    for name in ("memory", "staged_out"):
-        if previous.get(name) != config[name]:
+    for name, path in stores.items():
+        if previous.get(name) != path:
             raise ConfigError(
                 f"{out} is a learning run with {name.replace('_', '-')} {previous.get(name)}; "
-                f"this one has {config[name]}. Resume with the same stores or use another --out"
+                f"this one has {path}. Resume with the same stores or use another --out"
             )
 
 

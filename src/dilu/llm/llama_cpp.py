@@ -7,6 +7,7 @@ request is reused from the KV cache instead of being processed again.
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import logging
 import os
@@ -92,8 +93,7 @@ class LlamaCppClient(LLMClient):
     `Completion.cached_prompt_tokens` says how many were reused and
     `Completion.prompt_seconds` how long the rest took.
 
-    The client is thread-safe (one request at a time); the model is loaded on the first
-    request, or eagerly with ``preload=True``.
+    The client is thread-safe (one request at a time).
 
     Args:
         model: a GGUF file path, a name from `dilu.llm.models.PACKAGED_MODELS`, or ``None``
@@ -110,7 +110,9 @@ class LlamaCppClient(LLMClient):
             ``"chatml"`` or ``"gemma"``, or a Jinja2 chat template.
         reuse_prompt: keep the previous request's KV cache for prefix reuse; ``False``
             processes every prompt from scratch (for measuring what reuse saves).
-        preload: load the model in the constructor rather than on first use.
+        preload: load the model in the constructor, so a missing dependency or a corrupt
+            file fails here rather than at the first decision; ``False`` defers it to the
+            first request.
         verbose: let llama.cpp print its own logs to stderr.
 
     Raises:
@@ -126,13 +128,13 @@ class LlamaCppClient(LLMClient):
         n_ctx: int = 4096,
         n_threads: int | None = None,
         n_batch: int = 512,
-        max_tokens: int = 256,
+        max_tokens: int = 160,
         temperature: float = 0.0,
         repeat_penalty: float = 1.0,
         seed: int = 0,
         chat_format: str | None = None,
         reuse_prompt: bool = True,
-        preload: bool = False,
+        preload: bool = True,
         verbose: bool = False,
     ) -> None:
         for name, value in (("n_ctx", n_ctx), ("n_batch", n_batch), ("max_tokens", max_tokens)):
@@ -145,6 +147,7 @@ class LlamaCppClient(LLMClient):
         if repeat_penalty <= 0:
             raise ConfigError(f"repeat_penalty must be > 0 (1.0 is none), got {repeat_penalty}")
         self.model_path = resolve_model_path(model)
+        _require_llama_cpp()
         self.n_ctx = n_ctx
         self.n_threads = n_threads or os.cpu_count() or 1
         self.n_batch = n_batch
@@ -243,7 +246,7 @@ class LlamaCppClient(LLMClient):
                     seed=self.seed,
                     grammar=grammar,
                 )
-            except ValueError as exc:
+            except (ValueError, RuntimeError) as exc:
                 raise LLMError(f"llama.cpp failed to generate: {exc}") from exc
             prompt_ms, evaluated = _perf_prompt(llama)
             latency = time.perf_counter() - started
@@ -280,9 +283,7 @@ class LlamaCppClient(LLMClient):
         try:
             import llama_cpp
         except ImportError as exc:
-            raise MissingDependencyError(
-                "llama-cpp-python", "llama", "The embedded LLM backend (LlamaCppClient)"
-            ) from exc
+            raise _missing_llama_cpp() from exc
         try:
             llama = llama_cpp.Llama(
                 model_path=str(self.model_path),
@@ -375,6 +376,22 @@ class LlamaCppClient(LLMClient):
                 raise ConfigError(f"cannot build a grammar from these settings: {exc}") from exc
             self._grammars[source] = grammar
         return self._grammars[source]
+
+
+def _missing_llama_cpp() -> MissingDependencyError:
+    return MissingDependencyError(
+        "llama-cpp-python", "llama", "The embedded LLM backend (LlamaCppClient)"
+    )
+
+
+def _require_llama_cpp() -> None:
+    """Fail early, without importing it, when llama-cpp-python is not installed."""
+    try:
+        found = importlib.util.find_spec("llama_cpp") is not None
+    except (ImportError, ValueError):  # ValueError: a module set to None in sys.modules
+        found = False
+    if not found:
+        raise _missing_llama_cpp()
 
 
 def _plain_formatter(msgs: list[dict[str, str]]) -> _Rendered:

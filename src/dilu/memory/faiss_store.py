@@ -1,48 +1,42 @@
-"""`FaissMemoryStore`: experiences in a FAISS inner-product index, persisted crash-safely.
+"""`FaissMemoryStore`: experiences in a FAISS inner-product index, exact or IVF, saved crash-safely.
 
-A saved store is a folder::
-
-    MANIFEST.json        format version, embedder id and dimension, count, checksums,
-                         and which generation folder holds the data
-    gen-000007/
-        index.faiss      the FAISS index (FAISS's own binary format, no pickle)
-        experiences.jsonl  one Experience per line, in insertion order
-        catalog.json     labels, ids, key digests, kinds and actions, line by line
-
-A save writes a complete new generation folder beside the current one, fsyncs it,
-and only then replaces ``MANIFEST.json`` by an atomic rename. Until that rename the
-manifest names the previous generation, which a save never touches, so a process
-killed at any point (or a full disk) leaves the previous state loadable. The
-previous generation is kept after a switch so that a reader that has just read the
-old manifest still finds its files.
+The store keeps experiences as JSON bytes in insertion order and their vectors in
+FAISS; `dilu.memory.faiss_layout` defines the folder it saves to and how a save
+survives a crash.
 """
 
 from __future__ import annotations
 
 import contextlib
 import hashlib
-import json
 import logging
 import math
-import os
-import re
-import secrets
-import shutil
 import threading
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
-from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, ValidationError
 
 from dilu.errors import ConfigError, MemoryCorruptError, MemoryMismatchError, MemoryStoreError
-from dilu.memory._durable import fsync_dir, fsync_file, sha256_file
 from dilu.memory.base import Embedder, MemoryStore
 from dilu.memory.embedders.registry import default_embedder, embedder_from_id
-from dilu.types import Experience, ExperienceKind, Recall, Scene
+from dilu.memory.faiss_layout import (
+    FORMAT,
+    FORMAT_VERSION,
+    MANIFEST_NAME,
+    SAVE_STAGES,
+    Catalog,
+    IndexInfo,
+    Manifest,
+    StoreOptions,
+    read_generation,
+    read_manifest,
+    write_generation,
+)
+from dilu.types import Action, Experience, Recall, Scene
 
 __all__ = [
     "DEFAULT_APPROXIMATE_THRESHOLD",
@@ -57,14 +51,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-FORMAT = "dilu-faiss-memory"
-"""The ``format`` field of every manifest this module writes."""
-
-FORMAT_VERSION = 1
-"""The on-disk layout version; a store made by a newer layout is refused."""
-
-MANIFEST_NAME = "MANIFEST.json"
-
 IndexKind = Literal["auto", "flat", "ivf"]
 """``flat``: exact search always. ``ivf``: approximate (IVF) as soon as there are enough
 vectors to train it. ``auto``: exact until ``approximate_threshold``, then IVF."""
@@ -76,33 +62,8 @@ DEFAULT_APPROXIMATE_THRESHOLD = 100_000
 MIN_IVF_TRAIN = 2048
 """Fewest vectors an IVF index is trained on; smaller stores stay exact."""
 
-SAVE_STAGES = (
-    "begin",
-    "index-written",
-    "experiences-partial",
-    "experiences-written",
-    "catalog-written",
-    "generation-renamed",
-    "manifest-written",
-    "manifest-switched",
-    "cleaned",
-)
-"""The points of a save at which `_checkpoint` is called, in order."""
-
-_INDEX_FILE = "index.faiss"
-_EXPERIENCES_FILE = "experiences.jsonl"
-_CATALOG_FILE = "catalog.json"
-_DATA_FILES = (_INDEX_FILE, _EXPERIENCES_FILE, _CATALOG_FILE)
-_LOCK_FILE = ".lock"
-_GEN_DIR = re.compile(r"^gen-(\d{6,})$")
-_TMP_DIR = re.compile(r"^\.tmp-gen-\d{6,}-[0-9a-f]+$")
 _TRAIN_PER_LIST = 64
 _RETRAIN_GROWTH = 4
-_KINDS = {k.value for k in ExperienceKind}
-
-
-def _checkpoint(stage: str) -> None:
-    """Mark a stage of a save. Does nothing; crash tests replace it to pause or fail there."""
 
 
 def _faiss() -> Any:
@@ -112,21 +73,24 @@ def _faiss() -> Any:
     return faiss
 
 
+@contextlib.contextmanager
+def _one_thread(faiss: Any) -> Iterator[None]:
+    # One query gains nothing from OpenMP threads, and on a busy machine their barriers
+    # cost milliseconds (48 ms instead of 0.04 ms for 1e3 vectors under load here). The
+    # setting belongs to the calling thread and is restored afterwards.
+    before = faiss.omp_get_max_threads()
+    if before == 1:
+        yield
+        return
+    faiss.omp_set_num_threads(1)
+    try:
+        yield
+    finally:
+        faiss.omp_set_num_threads(before)
+
+
 def _digest(key: str) -> str:
     return hashlib.blake2b(key.encode("utf-8"), digest_size=16).hexdigest()
-
-
-def _now() -> str:
-    return datetime.now(timezone.utc).isoformat()
-
-
-def _dilu_version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version("dilu")
-    except PackageNotFoundError:
-        return "unknown"
 
 
 def _choose_nlist(n: int) -> int:
@@ -141,55 +105,6 @@ def _choose_nlist(n: int) -> int:
 
 def _default_nprobe(nlist: int) -> int:
     return max(8, nlist // 64)
-
-
-class _FileEntry(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    sha256: str
-    bytes: int
-
-
-class _IndexInfo(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    kind: Literal["flat", "ivf"]
-    metric: Literal["inner_product"] = "inner_product"
-    nlist: int | None = None
-    trained_at: int = 0
-
-
-class _Options(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    dedupe: bool = True
-    index: IndexKind = "auto"
-    approximate_threshold: int = DEFAULT_APPROXIMATE_THRESHOLD
-    nprobe: int | None = None
-
-
-class _Manifest(BaseModel):
-    model_config = ConfigDict(extra="ignore")
-    format: str
-    format_version: int
-    generation: int
-    data_dir: str
-    previous_data_dir: str | None = None
-    embedder_id: str
-    dim: int
-    count: int
-    next_label: int
-    index: _IndexInfo
-    options: _Options = Field(default_factory=_Options)
-    files: dict[str, _FileEntry]
-    saved_at: str = ""
-    dilu_version: str = ""
-
-
-class _Catalog(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-    labels: list[int]
-    ids: list[str]
-    key_digests: list[str]
-    kinds: list[str]
-    actions: list[int]
 
 
 class StoreStats(BaseModel):
@@ -226,61 +141,6 @@ class StoreStats(BaseModel):
     kinds: dict[str, int]
     actions: dict[str, int]
     disk_bytes: int | None = None
-
-
-def _read_manifest(root: Path) -> _Manifest:
-    path = root / MANIFEST_NAME
-    try:
-        raw = path.read_bytes()
-    except FileNotFoundError:
-        raise MemoryStoreError(
-            f"{root} holds no memory store (no {MANIFEST_NAME}); create one with "
-            "FaissMemoryStore(path=...) and save(), or 'dilu memory init'"
-        ) from None
-    except OSError as exc:
-        raise MemoryStoreError(f"cannot read {path}: {exc}") from exc
-    try:
-        data = json.loads(raw)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MemoryCorruptError(f"{path} is not valid JSON ({exc}); the store is damaged") from exc
-    if not isinstance(data, dict) or data.get("format") != FORMAT:
-        raise MemoryCorruptError(
-            f"{path} is not a {FORMAT} manifest (format {data.get('format')!r})"
-            if isinstance(data, dict)
-            else f"{path} is not a {FORMAT} manifest"
-        )
-    version = data.get("format_version")
-    if isinstance(version, int) and version > FORMAT_VERSION:
-        raise MemoryStoreError(
-            f"{root} was written in store format {version}, newer than this dilu reads "
-            f"({FORMAT_VERSION}); upgrade dilu"
-        )
-    try:
-        return _Manifest.model_validate(data)
-    except ValidationError as exc:
-        raise MemoryCorruptError(f"{path} is missing or has bad fields: {exc}") from exc
-
-
-class _DirLock:
-    """An exclusive advisory lock on a store folder, so two processes never save at once."""
-
-    def __init__(self, root: Path) -> None:
-        self.path = root / _LOCK_FILE
-        self._fd: int | None = None
-
-    def __enter__(self) -> _DirLock:
-        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not POSIX
-            return self
-        fcntl.flock(self._fd, fcntl.LOCK_EX)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._fd is not None:
-            os.close(self._fd)  # closing releases the lock
-            self._fd = None
 
 
 class FaissMemoryStore(MemoryStore):
@@ -326,10 +186,10 @@ class FaissMemoryStore(MemoryStore):
     ) -> None:
         self._lock = threading.RLock()
         self.path: Path | None = Path(path).expanduser() if path is not None else None
-        manifest: _Manifest | None = None
+        manifest: Manifest | None = None
         if self.path is not None and (self.path / MANIFEST_NAME).exists():
-            manifest = _read_manifest(self.path)
-        stored = manifest.options if manifest is not None else _Options()
+            manifest = read_manifest(self.path)
+        stored = manifest.options if manifest is not None else StoreOptions()
         self.dedupe = stored.dedupe if dedupe is None else bool(dedupe)
         self.index_option: IndexKind = stored.index if index is None else index
         if self.index_option not in ("auto", "flat", "ivf"):
@@ -383,7 +243,7 @@ class FaissMemoryStore(MemoryStore):
             MemoryCorruptError: a file is damaged.
         """
         root = Path(path).expanduser()
-        _read_manifest(root)
+        read_manifest(root)
         return cls(embedder, root, verify=verify, **options)
 
     # ----------------------------------------------------------------- state
@@ -419,10 +279,21 @@ class FaissMemoryStore(MemoryStore):
 
     @property
     def nprobe(self) -> int | None:
-        """IVF lists searched per query, or ``None`` for a flat index."""
+        """IVF lists searched per query (``None`` for a flat index); more is slower and surer.
+
+        Setting it (or ``None`` for the default ``max(8, nlist/64)``) is saved with the store.
+        """
         if self._nlist is None:
             return None
         return self._nprobe_option or _default_nprobe(self._nlist)
+
+    @nprobe.setter
+    def nprobe(self, value: int | None) -> None:
+        if value is not None and value < 1:
+            raise ConfigError(f"nprobe must be >= 1, got {value}")
+        with self._lock:
+            self._nprobe_option = value
+            self._dirty = True
 
     def __repr__(self) -> str:
         where = f", path={str(self.path)!r}" if self.path is not None else ""
@@ -751,7 +622,8 @@ class FaissMemoryStore(MemoryStore):
                 f"embedder {self.embedder.embedder_id} gave a query of shape {query.shape}, "
                 f"expected (1, {self.dim})"
             )
-        with self._lock:
+        faiss = _faiss()
+        with self._lock, _one_thread(faiss):
             self._set_search_params()
             scores, labels = self._index.search(query, min(k, len(self._records)))
             out: list[Recall] = []
@@ -778,8 +650,6 @@ class FaissMemoryStore(MemoryStore):
                 folder = self.path / f"gen-{self._generation:06d}"
                 with contextlib.suppress(OSError):
                     disk = sum(p.stat().st_size for p in folder.iterdir())
-            from dilu.types import Action
-
             return StoreStats(
                 count=len(self._records),
                 embedder_id=self.embedder.embedder_id,
@@ -815,178 +685,46 @@ class FaissMemoryStore(MemoryStore):
                 return
             if target == self.path and not self._dirty and self._generation is not None:
                 return
-            generation = self._write(target, rebinding=target != self.path)
+            generation = self._write(target, new_home=target != self.path)
             self.path, self._generation, self._dirty = target, generation, False
 
     def close(self) -> None:
         """Save pending changes (if the store has a path)."""
         self.save()
 
-    def _write(self, root: Path, rebinding: bool) -> int:
-        try:
-            root.mkdir(parents=True, exist_ok=True)
-        except OSError as exc:
-            raise MemoryStoreError(f"cannot create the memory folder {root}: {exc}") from exc
-        with _DirLock(root):
-            current = _read_manifest(root) if (root / MANIFEST_NAME).exists() else None
-            if current is None:
-                strangers = [
-                    p.name
-                    for p in root.iterdir()
-                    if p.name != _LOCK_FILE
-                    and not _GEN_DIR.match(p.name)
-                    and not _TMP_DIR.match(p.name)
-                ]
-                if strangers:
-                    raise MemoryStoreError(
-                        f"{root} is not empty and holds no memory store (found {strangers[0]!r}); "
-                        "save to an empty or new folder"
-                    )
-            elif rebinding:
-                raise MemoryStoreError(
-                    f"{root} already holds a memory store; open it with FaissMemoryStore.open() "
-                    "and merge, or save to an empty folder"
-                )
-            gens = [int(m.group(1)) for p in root.iterdir() if (m := _GEN_DIR.match(p.name))]
-            generation = max([*gens, current.generation if current else 0]) + 1
-            tmp = root / f".tmp-gen-{generation:06d}-{secrets.token_hex(4)}"
-            final = root / f"gen-{generation:06d}"
-            switched = False
-            try:
-                tmp.mkdir()
-                _checkpoint("begin")
-                files = self._write_generation(tmp)
-                os.rename(tmp, final)
-                fsync_dir(root)
-                _checkpoint("generation-renamed")
-                manifest = self._manifest(generation, final.name, current, files)
-                self._switch_manifest(root, manifest)
-                switched = True
-                _checkpoint("manifest-switched")
-            except (OSError, RuntimeError) as exc:
-                if not switched:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                    shutil.rmtree(final, ignore_errors=True)
-                raise MemoryStoreError(
-                    f"could not save the memory to {root}: {exc}. The previously saved state "
-                    "is unchanged and the changes are still in memory; free space or fix the "
-                    "folder and save again"
-                ) from exc
-            except BaseException:
-                if not switched:
-                    shutil.rmtree(tmp, ignore_errors=True)
-                    shutil.rmtree(final, ignore_errors=True)
-                raise
-            keep = {final.name} | ({current.data_dir} if current else set())
-            self._collect_garbage(root, keep)
-            _checkpoint("cleaned")
-            return generation
-
-    def _write_generation(self, folder: Path) -> dict[str, _FileEntry]:
-        faiss = _faiss()
-        index_path = folder / _INDEX_FILE
-        faiss.write_index(self._index, str(index_path))
-        fsync_file(index_path)
-        _checkpoint("index-written")
+    def _write(self, root: Path, new_home: bool) -> int:
         records = list(self._records.items())
-        with open(folder / _EXPERIENCES_FILE, "wb") as f:
-            half = len(records) // 2
-            for i, (_, raw) in enumerate(records):
-                if i == half:
-                    f.flush()
-                    _checkpoint("experiences-partial")
-                f.write(raw)
-                f.write(b"\n")
-            if not records:
-                _checkpoint("experiences-partial")
-            f.flush()
-            os.fsync(f.fileno())
-        _checkpoint("experiences-written")
         meta = [self._meta[label] for label, _ in records]
-        catalog = {
-            "labels": [label for label, _ in records],
-            "ids": [m[0] for m in meta],
-            "key_digests": [m[1] for m in meta],
-            "kinds": [m[2] for m in meta],
-            "actions": [m[3] for m in meta],
-        }
-        with open(folder / _CATALOG_FILE, "w", encoding="utf-8") as f:
-            json.dump(catalog, f, separators=(",", ":"))
-            f.flush()
-            os.fsync(f.fileno())
-        _checkpoint("catalog-written")
-        fsync_dir(folder)
-        return {
-            name: _FileEntry(
-                sha256=sha256_file(folder / name), bytes=(folder / name).stat().st_size
-            )
-            for name in _DATA_FILES
-        }
-
-    def _manifest(
-        self,
-        generation: int,
-        data_dir: str,
-        current: _Manifest | None,
-        files: dict[str, _FileEntry],
-    ) -> _Manifest:
-        return _Manifest(
-            format=FORMAT,
-            format_version=FORMAT_VERSION,
-            generation=generation,
-            data_dir=data_dir,
-            previous_data_dir=current.data_dir if current else None,
+        catalog = Catalog(
+            labels=[label for label, _ in records],
+            ids=[m[0] for m in meta],
+            key_digests=[m[1] for m in meta],
+            kinds=[m[2] for m in meta],
+            actions=[m[3] for m in meta],
+        )
+        manifest = Manifest(
             embedder_id=self.embedder.embedder_id,
             dim=self.dim,
-            count=len(self._records),
+            count=len(records),
             next_label=self._next_label,
-            index=_IndexInfo(kind=self._index_kind, nlist=self._nlist, trained_at=self._trained_at),
-            options=_Options(
+            index=IndexInfo(kind=self._index_kind, nlist=self._nlist, trained_at=self._trained_at),
+            options=StoreOptions(
                 dedupe=self.dedupe,
                 index=self.index_option,
                 approximate_threshold=self.approximate_threshold,
                 nprobe=self._nprobe_option,
             ),
-            files=files,
-            saved_at=_now(),
-            dilu_version=_dilu_version(),
+        )
+        return write_generation(
+            root,
+            index=self._index,
+            records=[raw for _, raw in records],
+            catalog=catalog,
+            manifest=manifest,
+            new_home=new_home,
         )
 
-    def _switch_manifest(self, root: Path, manifest: _Manifest) -> None:
-        path = root / MANIFEST_NAME
-        tmp = root / f".{MANIFEST_NAME}.tmp-{secrets.token_hex(4)}"
-        try:
-            with open(tmp, "w", encoding="utf-8") as f:
-                f.write(manifest.model_dump_json(indent=2))
-                f.flush()
-                os.fsync(f.fileno())
-            _checkpoint("manifest-written")
-            os.replace(tmp, path)
-        except BaseException:
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-            raise
-        fsync_dir(root)
-
-    def _collect_garbage(self, root: Path, keep: set[str]) -> None:
-        for entry in root.iterdir():
-            name = entry.name
-            stale = (
-                (_GEN_DIR.match(name) is not None and name not in keep)
-                or _TMP_DIR.match(name) is not None
-                or name.startswith(f".{MANIFEST_NAME}.tmp-")
-            )
-            if not stale:
-                continue
-            try:
-                if entry.is_dir():
-                    shutil.rmtree(entry)
-                else:
-                    entry.unlink()
-            except OSError as exc:
-                log.warning("could not remove stale %s: %s", entry, exc)
-
-    def _load(self, root: Path, manifest: _Manifest, verify: bool) -> None:
+    def _load(self, root: Path, manifest: Manifest, verify: bool) -> None:
         if manifest.embedder_id != self.embedder.embedder_id:
             raise MemoryMismatchError(
                 f"{root} was built with embedder {manifest.embedder_id!r} but this store uses "
@@ -998,47 +736,7 @@ class FaissMemoryStore(MemoryStore):
                 f"{root} holds {manifest.dim}-d vectors but embedder "
                 f"{self.embedder.embedder_id!r} makes {self.dim}-d ones"
             )
-        folder = root / manifest.data_dir
-        if not _GEN_DIR.match(manifest.data_dir):
-            raise MemoryCorruptError(
-                f"{root / MANIFEST_NAME} names a bad data folder {manifest.data_dir!r}"
-            )
-        for name in _DATA_FILES:
-            entry = manifest.files.get(name)
-            path = folder / name
-            if entry is None:
-                raise MemoryCorruptError(f"{root / MANIFEST_NAME} lists no checksum for {name}")
-            try:
-                size = path.stat().st_size
-            except FileNotFoundError:
-                raise MemoryCorruptError(f"{path} is missing; the store is damaged") from None
-            if size != entry.bytes:
-                raise MemoryCorruptError(
-                    f"{path} has {size} bytes, the manifest says {entry.bytes}; the file is damaged"
-                )
-            if verify and sha256_file(path) != entry.sha256:
-                raise MemoryCorruptError(f"{path} fails its sha256 checksum; the file is damaged")
-        catalog = self._read_catalog(folder / _CATALOG_FILE, manifest.count)
-        lines = (folder / _EXPERIENCES_FILE).read_bytes().split(b"\n")
-        if lines and lines[-1] == b"":
-            lines.pop()
-        if len(lines) != manifest.count:
-            raise MemoryCorruptError(
-                f"{folder / _EXPERIENCES_FILE} has {len(lines)} experiences, the manifest says "
-                f"{manifest.count}"
-            )
-        faiss = _faiss()
-        try:
-            index = faiss.read_index(str(folder / _INDEX_FILE))
-        except RuntimeError as exc:
-            raise MemoryCorruptError(
-                f"{folder / _INDEX_FILE} is not a readable FAISS index: {exc}"
-            ) from exc
-        if index.ntotal != manifest.count or index.d != manifest.dim:
-            raise MemoryCorruptError(
-                f"{folder / _INDEX_FILE} holds {index.ntotal} vectors of dimension {index.d}; "
-                f"the manifest says {manifest.count} of {manifest.dim}"
-            )
+        index, lines, catalog = read_generation(root, manifest, verify)
         self._records = dict(zip(catalog.labels, lines, strict=True))
         self._meta = {
             label: (i, d, k, a)
@@ -1062,17 +760,3 @@ class FaissMemoryStore(MemoryStore):
         self._trained_at = manifest.index.trained_at
         self._generation = manifest.generation
         self._dirty = False
-
-    def _read_catalog(self, path: Path, count: int) -> _Catalog:
-        try:
-            catalog = _Catalog.model_validate_json(path.read_bytes())
-        except ValidationError as exc:
-            raise MemoryCorruptError(f"{path} is not a valid catalog: {exc}") from exc
-        columns = (catalog.labels, catalog.ids, catalog.key_digests, catalog.kinds, catalog.actions)
-        if any(len(c) != count for c in columns):
-            raise MemoryCorruptError(f"{path} does not list {count} experiences in every column")
-        if len(set(catalog.labels)) != count or len(set(catalog.ids)) != count:
-            raise MemoryCorruptError(f"{path} repeats a label or an id")
-        if not set(catalog.kinds) <= _KINDS:
-            raise MemoryCorruptError(f"{path} names an unknown experience kind")
-        return catalog

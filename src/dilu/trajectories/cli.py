@@ -242,6 +242,12 @@ def run_import_trajectories(args: argparse.Namespace) -> int:
         f"experiences made: {made} (reasoning by {authors})\n"
         f"store {out}: {before} -> {len(store)} experiences"
     )
+    replaced = sum(report.experiences.values()) - (len(store) - before)
+    if replaced > 0:
+        print(
+            f"note: {replaced} experience(s) had the key of one already stored and replaced it "
+            "(the store keeps one experience per key)"
+        )
     if report.skipped_tracks:
         print(
             f"note: {report.skipped_tracks} track(s) drive a carriageway with no lane markings "

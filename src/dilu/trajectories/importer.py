@@ -226,6 +226,9 @@ class TrajectoryImporter:
         options: what to import; defaults when ``None``.
         descriptor: describes the rebuilt scenes; ``HighwayDescriptor()`` when ``None``.
         explainer: writes the reasoning; `TeacherExplainer` when ``None``.
+
+    Attributes:
+        report: what this importer has read and made so far.
     """
 
     def __init__(
@@ -270,6 +273,14 @@ class TrajectoryImporter:
                     "check the markings and which direction they belong to (upper: towards "
                     "decreasing x, lower: towards increasing x)"
                 )
+            log.info(
+                "%s: %d rows, %d tracks, %s; a decision every %d frames",
+                recording.tracks.path,
+                index.rows,
+                len(index.tracks),
+                "sorted by frame" if index.frame_sorted else "not sorted by frame",
+                step,
+            )
             self._scanned[key] = _Scanned(index, ways, step)
             self.report.recordings += 1
             self.report.rows += index.rows
@@ -286,13 +297,14 @@ class TrajectoryImporter:
         wanted = set(self.options.tracks) if self.options.tracks is not None else None
         margin = self.options.edge_margin_m
         decisions: list[ObservedDecision] = []
+        skipped = 0
         for track_id in sorted(scanned.index.tracks):
             if wanted is not None and track_id not in wanted:
                 continue
             summary = scanned.index.tracks[track_id]
             way = scanned.ways.get(summary.direction)
             if way is None:
-                self.report.skipped_tracks += 1
+                skipped += 1
                 continue
             states = [way.vehicle(row) for row in summary.samples]
             for step, (now, later) in enumerate(zip(states, states[1:], strict=False)):
@@ -312,6 +324,13 @@ class TrajectoryImporter:
                         speed_after=later.speed,
                     )
                 )
+        if skipped:
+            log.warning(
+                "%s: skipped %d track(s) driving a carriageway with no lane markings",
+                recording.tracks.path,
+                skipped,
+            )
+        self.report.skipped_tracks += skipped
         return decisions
 
     def select(self, decisions: Sequence[ObservedDecision]) -> list[ObservedDecision]:

@@ -9,7 +9,7 @@ from __future__ import annotations
 import csv
 import math
 import re
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Container, Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal, NamedTuple
@@ -293,11 +293,20 @@ class TracksFile:
                 counter[0] += len(raw)
                 yield raw.decode("utf-8")
 
-    def chunks(self, phase: str = "read") -> Iterator[list[tuple[int, TrackRow]]]:
+    def chunks(
+        self,
+        phase: str = "read",
+        frames: Container[int] | None = None,
+        *,
+        until: int | None = None,
+    ) -> Iterator[list[tuple[int, TrackRow]]]:
         """Yield the rows in file order, in chunks of ``(line number, row)`` pairs.
 
         Args:
             phase: the pass's name, passed on to the progress callback.
+            frames: keep only rows of these frames; the others are skipped without
+                parsing their values (a scan has checked them already).
+            until: stop at the first row of a later frame; only for files sorted by frame.
 
         Raises:
             ConfigError: a value is missing or not a number, or a frame or id is not an
@@ -307,70 +316,71 @@ class TracksFile:
         counter = [0]
         reader = csv.reader(self._lines(counter))
         next(reader, None)
-        idx = self._indices
-        width = max(idx) + 1
-        half = 0.5 if self.anchor == "top-left" else 0.0
+        frame_index = self._indices[0]
         rows_read = 0
         chunk: list[tuple[int, TrackRow]] = []
         for line_no, fields in enumerate(reader, start=2):
             if not fields or (len(fields) == 1 and not fields[0].strip()):
                 continue
-            if len(fields) < width:
-                raise ConfigError(
-                    f"{self.path}, line {line_no}: {len(fields)} fields, but the header "
-                    f"needs at least {width}; the file may be truncated"
-                )
-            try:
-                values = [float(fields[i]) for i in idx]
-            except ValueError:
-                bad = next(
-                    n
-                    for n, i in zip(REQUIRED_COLUMNS, idx, strict=True)
-                    if not _is_number(fields[i])
-                )
-                raise ConfigError(
-                    f"{self.path}, line {line_no}: column {self.columns[bad]!r} must be a "
-                    f"number, got {fields[idx[REQUIRED_COLUMNS.index(bad)]]!r}"
-                ) from None
-            if not all(math.isfinite(v) for v in values):
-                bad = next(
-                    n for n, v in zip(REQUIRED_COLUMNS, values, strict=True) if not math.isfinite(v)
-                )
-                raise ConfigError(
-                    f"{self.path}, line {line_no}: column {self.columns[bad]!r} is not finite"
-                )
-            frame, track = values[0], values[1]
-            if not (frame.is_integer() and track.is_integer()):
-                raise ConfigError(
-                    f"{self.path}, line {line_no}: frame and id must be integers, "
-                    f"got frame={fields[idx[0]]!r}, id={fields[idx[1]]!r}"
-                )
-            length, wide = values[4], values[5]
-            chunk.append(
-                (
-                    line_no,
-                    TrackRow(
-                        int(frame),
-                        int(track),
-                        values[2] + half * length,
-                        values[3] + half * wide,
-                        length,
-                        wide,
-                        values[6],
-                        values[7],
-                        values[8],
-                        values[9],
-                    ),
-                )
-            )
             rows_read += 1
-            if len(chunk) >= self.chunk_rows:
-                yield chunk
-                chunk = []
+            frame = _frame_number(fields, frame_index)
+            if until is not None and frame is not None and frame > until:
+                break
+            if frames is None or frame in frames:
+                chunk.append((line_no, self._parse(fields, line_no)))
+            if rows_read % self.chunk_rows == 0:
+                if chunk:
+                    yield chunk
+                    chunk = []
                 self._report(phase, counter[0], total, rows_read)
         if chunk:
             yield chunk
         self._report(phase, total, total, rows_read)
+
+    def _parse(self, fields: list[str], line_no: int) -> TrackRow:
+        idx = self._indices
+        if len(fields) <= max(idx):
+            raise ConfigError(
+                f"{self.path}, line {line_no}: {len(fields)} fields, but the header "
+                f"needs at least {max(idx) + 1}; the file may be truncated"
+            )
+        try:
+            values = [float(fields[i]) for i in idx]
+        except ValueError:
+            bad = next(
+                n for n, i in zip(REQUIRED_COLUMNS, idx, strict=True) if not _is_number(fields[i])
+            )
+            raise ConfigError(
+                f"{self.path}, line {line_no}: column {self.columns[bad]!r} must be a "
+                f"number, got {fields[idx[REQUIRED_COLUMNS.index(bad)]]!r}"
+            ) from None
+        if not all(math.isfinite(v) for v in values):
+            bad = next(
+                n for n, v in zip(REQUIRED_COLUMNS, values, strict=True) if not math.isfinite(v)
+            )
+            raise ConfigError(
+                f"{self.path}, line {line_no}: column {self.columns[bad]!r} is not finite"
+            )
+        frame, track = values[0], values[1]
+        if not (frame.is_integer() and track.is_integer()):
+            raise ConfigError(
+                f"{self.path}, line {line_no}: frame and id must be integers, "
+                f"got frame={fields[idx[0]]!r}, id={fields[idx[1]]!r}"
+            )
+        half = 0.5 if self.anchor == "top-left" else 0.0
+        length, wide = values[4], values[5]
+        return TrackRow(
+            int(frame),
+            int(track),
+            values[2] + half * length,
+            values[3] + half * wide,
+            length,
+            wide,
+            values[6],
+            values[7],
+            values[8],
+            values[9],
+        )
 
     def _report(self, phase: str, done: int, total: int, rows: int) -> None:
         if self.progress is not None:
@@ -400,7 +410,7 @@ class TracksFile:
         for start in range(0, len(targets), max_frames):
             batch = set(targets[start : start + max_frames])
             held: dict[int, list[TrackRow]] = {f: [] for f in batch}
-            for chunk in self.chunks("scenes"):
+            for chunk in self.chunks("scenes", batch):
                 for _, row in chunk:
                     bucket = held.get(row.frame)
                     if bucket is not None:
@@ -410,21 +420,26 @@ class TracksFile:
                     yield frame, held[frame]
 
     def _frames_sorted(self, targets: set[int]) -> Iterator[tuple[int, list[TrackRow]]]:
-        last = max(targets)
         current: int | None = None
         rows: list[TrackRow] = []
-        for chunk in self.chunks("scenes"):
+        for chunk in self.chunks("scenes", targets, until=max(targets)):
             for _, row in chunk:
                 if row.frame != current:
                     if current is not None and rows:
                         yield current, rows
                     current, rows = row.frame, []
-                    if current > last:
-                        return
-                if current in targets:
-                    rows.append(row)
+                rows.append(row)
         if current is not None and rows:
             yield current, rows
+
+
+def _frame_number(fields: list[str], index: int) -> int | None:
+    """The row's frame, or ``None`` when it is not an integer (the full parse then reports it)."""
+    try:
+        value = float(fields[index])
+    except (ValueError, IndexError):
+        return None
+    return int(value) if value.is_integer() else None
 
 
 def _is_number(text: str) -> bool:
