@@ -51,6 +51,8 @@ nav:
       - Descriptor: interfaces/descriptor.md
       - Environment, decoder, reflector: interfaces/others.md
   - Guides:
+      - Memory: memory.md
+      - Learning: learning.md
       - The embedded LLM: embedded-llm.md
       - Memory from trajectories: trajectories.md
   - Examples: examples.md

@@ -11,6 +11,9 @@ With threads only, environment steps and scene descriptions of all episodes shar
 one core (the interpreter lock), which caps the gain at about 16 (1 + c) / (1 + 16 c)
 for c seconds of CPU per decision; processes of threads lift that cap.
 
+The server (`dilu.testing.FakeOpenAIServer`) runs in its own process, as a real one
+would, so its threads do not compete with the episodes for the interpreter lock.
+
 The environment is real highway-env on ``highway-fast-v0`` with the fast variant's
 own traffic (20 vehicles, 5 Hz simulation) and 4 lanes at density 2; episodes stop
 after ``--max-steps`` decisions (default 5) so the sequential run takes about 80 s.
@@ -21,7 +24,9 @@ after ``--max-steps`` decisions (default 5) so the sequential run takes about 80
 from __future__ import annotations
 
 import argparse
+import multiprocessing
 import time
+from multiprocessing.connection import Connection
 
 from dilu.config import PROTOCOL_SEEDS, HighwaySetting
 from dilu.eval import AgentSpec, OpenAILLMSpec, evaluate
@@ -40,6 +45,14 @@ FAST_SETTING = HighwaySetting(
 )
 
 
+def _serve(conn: Connection, reply: str, delay: float) -> None:
+    """Run the 1-s server in its own process, as a real server would be."""
+    with FakeOpenAIServer(reply=reply, delay=delay) as server:
+        conn.send((server.base_url, server.model))
+        conn.recv()
+        conn.send(server.peak_concurrency)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=16)
@@ -49,21 +62,27 @@ def main() -> None:
     seeds = BENCH_SEEDS[: args.episodes]
 
     reply = "The lane ahead is clear, so I keep my lane and speed.\nFinal decision: 1"
-    with FakeOpenAIServer(reply=reply, delay=args.delay) as server:
-        spec = AgentSpec(
-            name="dilu-0shot-server",
-            kind="dilu",
-            shots=0,
-            llm=OpenAILLMSpec(base_url=server.base_url, model=server.model, api_key_env=None),
-        )
-        half = max(1, args.episodes // 2)
-        runs = {
-            "sequential": {"runner": "sequential"},
-            "thread": {"runner": "thread", "workers": args.episodes},
-            "process": {"runner": "process", "workers": 2, "threads": half},
-        }
-        timings = {}
-        reports = {}
+    here, there = multiprocessing.get_context("spawn").Pipe()
+    server = multiprocessing.get_context("spawn").Process(
+        target=_serve, args=(there, reply, args.delay), daemon=True
+    )
+    server.start()
+    base_url, model = here.recv()
+    spec = AgentSpec(
+        name="dilu-0shot-server",
+        kind="dilu",
+        shots=0,
+        llm=OpenAILLMSpec(base_url=base_url, model=model, api_key_env=None),
+    )
+    half = max(1, args.episodes // 2)
+    runs = {
+        "sequential": {"runner": "sequential"},
+        "thread": {"runner": "thread", "workers": args.episodes},
+        "process": {"runner": "process", "workers": 2, "threads": half},
+    }
+    timings = {}
+    reports = {}
+    try:
         for label, options in runs.items():
             started = time.perf_counter()
             reports[label] = evaluate(
@@ -80,7 +99,12 @@ def main() -> None:
                 f"{timings[label]:.1f} s wall {options}",
                 flush=True,
             )
-        peak = server.peak_concurrency
+        here.send("stop")
+        peak = here.recv()
+    finally:
+        server.join(timeout=10)
+        if server.is_alive():
+            server.terminate()
 
     baseline = [r.comparable() for r in reports["sequential"].records]
     same = all([r.comparable() for r in reports[k].records] == baseline for k in runs)

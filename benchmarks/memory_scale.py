@@ -93,12 +93,12 @@ from dilu.memory.faiss_store import FaissMemoryStore
 sys.path.insert(0, sys.argv[2])
 from memory_scale import TableEmbedder
 import numpy as np
-t = time.perf_counter()
+t, cpu = time.perf_counter(), time.process_time()
 store = FaissMemoryStore.open(sys.argv[1], TableEmbedder(np.zeros((1, 384), np.float32)))
-seconds = time.perf_counter() - t
+seconds, cpu = time.perf_counter() - t, time.process_time() - cpu
 with open("/proc/self/status") as f:
     rss = next(int(l.split()[1]) / 1024 for l in f if l.startswith("VmRSS:"))
-print(json.dumps({"load_s": seconds, "rss_mb": rss, "count": len(store)}))
+print(json.dumps({"load_s": seconds, "load_cpu_s": cpu, "rss_mb": rss, "count": len(store)}))
 """
 
 
@@ -112,11 +112,11 @@ def run(
     provenance = Provenance(source="teacher")
     store = FaissMemoryStore(TableEmbedder(table))
     batch = 10_000
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     for a in range(0, n, batch):
         b = min(n, a + batch)
         store.add([light(i, provenance) for i in range(a, b)], vectors=vectors[a:b])
-    add_s = time.perf_counter() - t
+    add_s, add_cpu = time.perf_counter() - t, time.process_time() - cpu
 
     import faiss
 
@@ -125,16 +125,18 @@ def run(
     _, truth = exact.search(table, 5)
     del exact
 
-    def measure(store: FaissMemoryStore) -> tuple[float, float, float]:
-        times, agree = [], 0
+    def measure(store: FaissMemoryStore) -> tuple[float, float, float, float]:
+        times, cpus, agree = [], [], 0
         for q in range(queries):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             hits = store.search(f"q:{q}", 5)
             times.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
             got = {int(h.experience.id[1:]) for h in hits}
             agree += len(got & set(truth[q].tolist()))
-        ms = np.array(times) * 1e3
-        return float(np.percentile(ms, 50)), float(np.percentile(ms, 95)), agree / (5 * queries)
+        ms, cpu_ms = np.array(times) * 1e3, np.array(cpus) * 1e3
+        p50, p95 = float(np.percentile(ms, 50)), float(np.percentile(ms, 95))
+        return p50, p95, float(np.percentile(cpu_ms, 50)), agree / (5 * queries)
 
     rows = []
     settings = [None] if store.index_kind == "flat" else [*sweep, None]
@@ -142,7 +144,7 @@ def run(
         if store.index_kind == "ivf":
             store.nprobe = nprobe
         store.search("q:0", 5)  # warm up
-        p50, p95, recall = measure(store)
+        p50, p95, cpu50, recall = measure(store)
         rows.append(
             {
                 "n": n,
@@ -151,15 +153,17 @@ def run(
                 "nprobe": store.nprobe,
                 "default_nprobe": nprobe is None,
                 "add_per_s": n / add_s,
+                "add_per_cpu_s": n / add_cpu,
                 "query_p50_ms": p50,
+                "query_cpu_p50_ms": cpu50,
                 "query_p95_ms": p95,
                 "recall_at_5": recall,
             }
         )
     path = workdir / f"store-{n}"
-    t = time.perf_counter()
+    t, cpu = time.perf_counter(), time.process_time()
     store.save(path)
-    save_s = time.perf_counter() - t
+    save_s, save_cpu = time.perf_counter() - t, time.process_time() - cpu
     build_rss = rss_mb()
     disk = store.stats().disk_bytes
     del store, vectors
@@ -172,7 +176,9 @@ def run(
     for row in rows:
         row.update(
             save_s=save_s,
+            save_cpu_s=save_cpu,
             load_s=loaded["load_s"],
+            load_cpu_s=loaded["load_cpu_s"],
             load_rss_mb=loaded["rss_mb"],
             build_rss_mb=build_rss,
             disk_mb=(disk or 0) / 1e6,
@@ -185,7 +191,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--sizes", default="1000,100000,1000000")
     parser.add_argument("--queries", type=int, default=300)
-    parser.add_argument("--nprobe-sweep", default="8,16,32,64")
+    parser.add_argument("--nprobe-sweep", default="4,8,16,32")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
     sizes = [int(float(s)) for s in args.sizes.split(",")]
@@ -197,22 +203,22 @@ def main() -> None:
             rows.extend(run(n, args.queries, sweep, Path(tmp), rng))
             print(f"done {n}", file=sys.stderr, flush=True)
     print(
-        "| stored | index | nprobe | add /s | query p50 ms | query p95 ms | recall@5 | "
-        "save s | load s | load RSS MB | disk MB |"
+        "| stored | index | nprobe | add /s (/CPU-s) | query p50 ms (CPU) | query p95 ms | "
+        "recall@5 | save s (CPU) | load s (CPU) | load RSS MB | disk MB |"
     )
     print("|" + "---|" * 11)
     for r in rows:
-        nprobe = (
-            "-"
-            if r["nprobe"] is None
-            else f"{r['nprobe']}{' (default)' if r['default_nprobe'] else ''}"
-        )
+        nprobe = "-" if r["nprobe"] is None else str(r["nprobe"])
+        if r["default_nprobe"] and r["nprobe"] is not None:
+            nprobe += " (default)"
         index = r["index"] if r["nlist"] is None else f"ivf{r['nlist']}"
         print(
-            f"| {r['n']:,} | {index} | {nprobe} | {r['add_per_s']:,.0f} | "
-            f"{r['query_p50_ms']:.2f} | {r['query_p95_ms']:.2f} | {r['recall_at_5']:.3f} | "
-            f"{r['save_s']:.2f} | "
-            f"{r['load_s']:.2f} | {r['load_rss_mb']:,.0f} | {r['disk_mb']:,.1f} |"
+            f"| {r['n']:,} | {index} | {nprobe} | "
+            f"{r['add_per_s']:,.0f} ({r['add_per_cpu_s']:,.0f}) | "
+            f"{r['query_p50_ms']:.2f} ({r['query_cpu_p50_ms']:.2f}) | {r['query_p95_ms']:.2f} | "
+            f"{r['recall_at_5']:.3f} | {r['save_s']:.1f} ({r['save_cpu_s']:.1f}) | "
+            f"{r['load_s']:.1f} ({r['load_cpu_s']:.1f}) | {r['load_rss_mb']:,.0f} | "
+            f"{r['disk_mb']:,.1f} |"
         )
     if args.out:
         Path(args.out).write_text(json.dumps(rows, indent=2))

@@ -62,7 +62,8 @@ def main(argv: list[str] | None = None) -> int:
         progress=progress,
     )
     print()
-    print(f"env {args.env_id}, seeds {args.seeds} ({len(seeds)}), {time.perf_counter() - started:.0f} s")
+    elapsed = time.perf_counter() - started
+    print(f"env {args.env_id}, seeds {args.seeds} ({len(seeds)}), {elapsed:.0f} s")
     print("agent        setting              SR      success steps (min/Q1/median/Q3/max)")
     for s in report.summaries():
         print(

@@ -31,7 +31,10 @@ with HighwayEnvironment("lane-4-density-2") as env:
 
 for step in result.steps:
     d = step.decision
-    print(f"step {step.step:2d}: {d.action.name:<10} {d.status.value:<8} {d.latency_s:5.2f} s")
+    tokens = f"{d.prompt_tokens} prompt + {d.completion_tokens} answer tokens"
+    print(
+        f"step {step.step:2d}: {d.action.name:<10} {d.status.value:<8} {d.latency_s:5.2f} s", tokens
+    )
 print(f"success steps: {result.success_steps}, outcome: {result.outcome.value}")
 if result.error:
     print(f"error: {result.error}")

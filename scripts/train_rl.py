@@ -37,8 +37,9 @@ def main() -> None:
     if not args.full_traffic:
         setting = setting.model_copy(update={"vehicles_count": 20, "simulation_frequency": 5})
     started = time.perf_counter()
-    path = train_rl(args.out, setting=setting, env_id=None, timesteps=args.timesteps,
-                    seed=args.seed, verbose=1)
+    path = train_rl(
+        args.out, setting=setting, env_id=None, timesteps=args.timesteps, seed=args.seed, verbose=1
+    )
     print(f"saved {path} after {time.perf_counter() - started:.0f} s")
 
 

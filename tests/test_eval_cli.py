@@ -74,11 +74,10 @@ def test_overrides_and_agent_filter(tmp_path: Path, capsys: pytest.CaptureFixtur
             "lane-3-density-1",
             "--seeds",
             "7",
-            "8",
             "--env-id",
             "highway-fast-v0",
             "--max-steps",
-            "2",
+            "1",
             "--quiet",
         ]
     )

@@ -87,5 +87,7 @@ def test_save_plots_writes_png_and_svg(tmp_path: Path) -> None:
 
 def test_plots_of_an_empty_report() -> None:
     empty = EvaluationReport()
-    assert plot_success_steps(empty).get_axes()[0].get_title() == "(no episodes)"
-    assert plot_success_rate(empty).get_axes()[0].patches == []
+    fig = plot_success_steps(empty)
+    assert fig.get_axes()[0].get_title() == "(no episodes)"
+    assert fig._suptitle.get_text() == "Success steps by agent"
+    assert len(plot_success_rate(empty).get_axes()[0].patches) == 0

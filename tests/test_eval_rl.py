@@ -106,8 +106,13 @@ def test_train_save_load_and_evaluate(tmp_path: Path) -> None:
     from dilu.config import HighwaySetting
 
     fast = HighwaySetting(
-        name="lane-3-density-1-fast", env_id="highway-fast-v0", lanes=3, density=1.0,
-        vehicles_count=10, simulation_frequency=5, duration=5,
+        name="lane-3-density-1-fast",
+        env_id="highway-fast-v0",
+        lanes=3,
+        density=1.0,
+        vehicles_count=10,
+        simulation_frequency=5,
+        duration=5,
     )
     path = train_rl(tmp_path / "dqn", setting=fast, env_id=None, timesteps=60)
     assert path.suffix == ".zip" and path.is_file()

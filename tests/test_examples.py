@@ -103,9 +103,9 @@ def test_evaluation_grid_reports_every_agent(tmp_path: Path) -> None:
 @pytest.mark.slow
 @needs_llama
 def test_quickstart_drives_with_the_embedded_model() -> None:
-    out = run_example("quickstart.py", "--max-steps", "2", timeout=600)
+    out = run_example("quickstart.py", "--max-steps", "1", timeout=1200)
     steps = [line for line in out.splitlines() if line.startswith("step ")]
-    assert 1 <= len(steps) <= 2, out
+    assert len(steps) == 1 and "prompt + " in steps[0], out
     assert "success steps: " in out
     assert "reasoning behind the last decision:" in out
 

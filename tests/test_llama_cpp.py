@@ -278,9 +278,13 @@ def test_prompt_longer_than_the_context_is_refused() -> None:
 
 
 @needs_model
-def test_empty_messages_are_refused(client: LlamaCppClient) -> None:
+def test_empty_messages_and_bad_settings_are_refused(client: LlamaCppClient) -> None:
     with pytest.raises(ConfigError, match="empty"):
         client.complete([])
+    with pytest.raises(ConfigError, match="max_tokens"):
+        client.complete(_ask(), GenerationSettings(max_tokens=0))
+    with pytest.raises(ConfigError, match="temperature"):
+        client.complete(_ask(), GenerationSettings(temperature=-0.5))
 
 
 @needs_model

@@ -281,6 +281,9 @@ def test_several_blamed_steps_each_get_a_request(crashed: EpisodeResult) -> None
     result = refl.reflect(crashed)
     assert [e.provenance.frame for e in result.experiences] == [3, 5]
     assert len(llm.requests) == 2
+    earlier, last = (m[-1].content for m, _ in llm.requests)
+    assert "collided 2 decision(s) later, after taking IDLE, IDLE." in earlier
+    assert "collided during this decision" in last
 
 
 @pytest.mark.parametrize("kwargs", [{"lookback": 0}, {"max_reasks": -1}])

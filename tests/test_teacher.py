@@ -104,9 +104,12 @@ def test_slows_for_a_close_slow_leader(teacher: TeacherDriver) -> None:
 
 
 def test_does_not_accelerate_into_a_short_gap(teacher: TeacherDriver) -> None:
-    scene = make_scene([car(1, 1, 255.0, LEVELS[6]), car(2, 0, 201.0, 25.0), car(3, 2, 199.0, 25.0)])
+    scene = make_scene(
+        [car(1, 1, 255.0, LEVELS[6]), car(2, 0, 201.0, 25.0), car(3, 2, 199.0, 25.0)]
+    )
     assert teacher.decide(scene).action is Action.IDLE
-    assert teacher.assess(scene, Action.FASTER).safe  # not plainly unsafe, only too close for comfort
+    # Accelerating is too close for comfort, not plainly unsafe.
+    assert teacher.assess(scene, Action.FASTER).safe
 
 
 def test_changes_lane_when_blocked_and_the_next_lane_is_free(teacher: TeacherDriver) -> None:
@@ -124,7 +127,7 @@ def test_refuses_lane_changes_beside_or_ahead_of_a_closing_car(teacher: TeacherD
     left = teacher.assess(scene, Action.LANE_LEFT)
     right = teacher.assess(scene, Action.LANE_RIGHT)
     assert not left.safe and "alongside" in left.reason and left.vehicle_id == 2
-    assert not right.safe and right.vehicle_id == 3 and "brake harder" in right.reason
+    assert not right.safe and right.vehicle_id == 3 and "brakes harder" in right.reason
 
 
 def test_does_not_start_a_second_lane_change_mid_manoeuvre(teacher: TeacherDriver) -> None:
@@ -158,11 +161,11 @@ def test_decision_record(teacher: TeacherDriver) -> None:
 @pytest.mark.parametrize(
     ("others", "action", "where"),
     [
-        ([car(1, 1, 207.0, 15.0)], Action.FASTER, "ahead in lane 1"),
-        ([car(1, 1, 207.0, 15.0)], Action.IDLE, "ahead in lane 1"),
+        ([car(1, 1, 207.0, 15.0)], Action.FASTER, "behind vehicle 1 in lane 1"),
+        ([car(1, 1, 207.0, 15.0)], Action.IDLE, "behind vehicle 1 in lane 1"),
         ([car(1, 0, 200.0, 25.0)], Action.LANE_LEFT, "alongside"),
-        ([car(1, 2, 190.0, 30.0)], Action.LANE_RIGHT, "brake harder"),
-        ([car(1, 2, 215.0, 5.0)], Action.LANE_RIGHT, "ahead in lane 2"),
+        ([car(1, 2, 190.0, 30.0)], Action.LANE_RIGHT, "brakes harder"),
+        ([car(1, 2, 215.0, 5.0)], Action.LANE_RIGHT, "behind vehicle 1 in lane 2"),
     ],
 )
 def test_assess_flags_unsafe_actions(
@@ -248,9 +251,9 @@ def step_record(index: int, scene: Scene, action: Action, crashed: bool = False)
 def rear_ending_episode() -> EpisodeResult:
     """An LLM that kept accelerating towards a slow car until it hit it."""
     frames = [
-        make_scene([car(1, 1, 240.0, 15.0)], step=0),
-        make_scene([car(1, 1, 228.0, 15.0)], speed=LEVELS[7], level=7, step=1),
-        make_scene([car(1, 1, 212.0, 15.0)], speed=LEVELS[8], level=8, step=2),
+        make_scene([car(1, 1, 270.0, 15.0)], step=0),
+        make_scene([car(1, 1, 258.0, 15.0)], speed=LEVELS[7], level=7, step=1),
+        make_scene([car(1, 1, 242.0, 15.0)], speed=LEVELS[8], level=8, step=2),
     ]
     steps = [
         step_record(0, frames[0], Action.FASTER),
@@ -320,6 +323,23 @@ def test_reflector_rejects_a_correction_that_repeats_the_faulty_action() -> None
     assert reflection.blamed_steps == [0]
     assert not reflection.experiences
     assert [r.reason for r in reflection.rejected] == ["repeats-faulty-action"]
+
+
+def test_reflector_does_not_blame_a_frame_where_nothing_was_safe() -> None:
+    doomed = make_scene([car(1, 1, 206.0, 10.0), car(2, 0, 200.0, 25.0), car(3, 2, 200.0, 25.0)])
+    episode = EpisodeResult(
+        seed=1,
+        setting="lane-4-density-2",
+        steps=[step_record(0, doomed, Action.FASTER, crashed=True)],
+        crashed=True,
+        outcome=EpisodeOutcome.COLLISION,
+    )
+    reflector = TeacherReflector()
+    assert not reflector.judge(episode.steps[0])
+    reflection = reflector.reflect(episode)
+    assert reflection.blamed_steps == [0]  # the fallback: the collision step itself
+    assert not reflection.experiences
+    assert [r.reason for r in reflection.rejected] == ["no-safe-action"]
 
 
 def test_reflector_ignores_a_successful_episode() -> None:

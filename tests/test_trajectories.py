@@ -463,6 +463,19 @@ def test_missing_meta_file_says_what_to_do(tmp_path: Path, recording_dir: Path) 
         find_recordings(empty)
 
 
+def test_a_folder_of_recordings_is_imported_together(recording_dir: Path, tmp_path: Path) -> None:
+    for prefix in ("01", "02"):
+        write_synthetic_recording(tmp_path, prefix=prefix)
+    recordings = find_recordings(tmp_path)
+    assert [r.meta.recording for r in recordings] == ["01", "02"]
+    importer = TrajectoryImporter(ImportOptions(limit=10), explainer=EchoExplainer())
+    experiences = list(importer.experiences(recordings))
+    assert len(experiences) == 10 and {e.provenance.recording for e in experiences} == {"01", "02"}
+    same = find_recordings(recording_dir / "01_tracks.csv")
+    with pytest.raises(ConfigError, match="several recordings are named"):
+        list(importer.experiences(same + same))
+
+
 def test_markings_for_the_wrong_direction_are_reported(recording_dir: Path) -> None:
     header, rows = _tracks_rows(recording_dir / "01_tracks.csv")
     (recording,) = find_recordings(

@@ -1,9 +1,9 @@
 """mkdocs hook that puts the real ``dilu COMMAND --help`` text into the docs at build time.
 
-A page writes ``<!-- dilu-help: drive -->`` (``<!-- dilu-help: memory init -->`` for a
-nested command, ``<!-- dilu-help -->`` for ``dilu`` itself) where the help belongs; the hook replaces the marker with the parser's own help,
-so the CLI reference can never drift from the code. A marker naming a command that does
-not exist fails the build.
+A page writes ``<!-- dilu-help: drive -->`` where the help belongs (``<!-- dilu-help:
+memory init -->`` for a nested command, ``<!-- dilu-help -->`` for ``dilu`` itself); the hook
+replaces the marker with the parser's own help, so the CLI reference can never drift from the
+code. A marker naming a command that does not exist fails the build.
 """
 
 from __future__ import annotations

@@ -261,7 +261,7 @@ def learn(
             _record_size(entry, target)
             if log is not None:
                 log.commit(entry)
-            logger.info(
+            logger.debug(
                 "seed %d: %s, %d success steps, +%d memories, %d rejected, memory %d",
                 seed, entry.outcome.value, entry.success_steps, len(entry.added),
                 len(entry.rejected), entry.memory_size,

@@ -54,7 +54,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="SETTING",
         help="override the config's settings",
     )
-    p.add_argument("--seeds", type=int, nargs="+", default=None, help="override the config's seeds")
+    p.add_argument(
+        "--seeds",
+        type=int,
+        nargs="+",
+        default=None,
+        metavar="SEED",
+        help="override the config's seeds",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="override the decision limit")
     p.add_argument(
         "--env-id",

@@ -130,7 +130,10 @@ def plot_success_steps(report: EvaluationReport) -> Any:
             ]
             ax.legend(handles=handles, title="recalled", loc="lower right", fontsize="small")
     axes[0].set_ylabel("success steps (decisions before the first collision)")
-    fig.suptitle("Success steps by memory size and shots")
+    gridded = any(
+        r.agent.memory_size is not None and r.agent.shots is not None for r in report.records
+    )
+    fig.suptitle("Success steps by memory size and shots" if gridded else "Success steps by agent")
     return fig
 
 

@@ -215,6 +215,10 @@ class LlamaCppClient(LLMClient):
         s = settings or GenerationSettings()
         if s.choices is not None and s.json_schema is not None:
             raise ConfigError("set either choices or json_schema in GenerationSettings, not both")
+        if s.max_tokens is not None and s.max_tokens < 1:
+            raise ConfigError(f"GenerationSettings.max_tokens must be >= 1, got {s.max_tokens}")
+        if s.temperature is not None and s.temperature < 0:
+            raise ConfigError(f"GenerationSettings.temperature must be >= 0, got {s.temperature}")
         with self._lock:
             started = time.perf_counter()
             llama = self._load()

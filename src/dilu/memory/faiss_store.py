@@ -104,7 +104,8 @@ def _choose_nlist(n: int) -> int:
 
 
 def _default_nprobe(nlist: int) -> int:
-    return max(8, nlist // 64)
+    # 8 of 2048 lists already gave recall@5 0.985 at 1e6 in benchmarks/memory_scale.py.
+    return max(8, nlist // 256)
 
 
 class StoreStats(BaseModel):
@@ -164,7 +165,7 @@ class FaissMemoryStore(MemoryStore):
             place) instead of adding a second copy. Default ``True``.
         index: ``"auto"`` (default), ``"flat"`` or ``"ivf"``; see `IndexKind`.
         approximate_threshold: size at which an ``auto`` store switches to IVF.
-        nprobe: IVF lists searched per query; ``None`` picks ``max(8, nlist/64)``.
+        nprobe: IVF lists searched per query; ``None`` picks ``max(8, nlist/256)``.
         verify: check every file's checksum when loading (default ``True``).
 
     Raises:
@@ -281,7 +282,7 @@ class FaissMemoryStore(MemoryStore):
     def nprobe(self) -> int | None:
         """IVF lists searched per query (``None`` for a flat index); more is slower and surer.
 
-        Setting it (or ``None`` for the default ``max(8, nlist/64)``) is saved with the store.
+        Setting it (or ``None`` for the default ``max(8, nlist/256)``) is saved with the store.
         """
         if self._nlist is None:
             return None

@@ -10,7 +10,7 @@ the convention of `dilu.types.Scene` producers.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,11 +19,16 @@ import numpy.typing as npt
 from dilu.types import Action, Scene, VehicleState
 
 __all__ = [
+    "DRIFT_HEADING",
     "Encounter",
+    "FloatArray",
     "LaneSpan",
     "Occupancy",
-    "encounters",
     "ego_occupancy",
+    "ego_target_lane",
+    "encounters",
+    "anticipate_braking",
+    "car_following_braking",
     "ego_speeds",
     "level_index",
     "other_occupancy",
@@ -40,6 +45,14 @@ SPEED_LAG_S = 0.6
 UNKNOWN_LEVEL_STEP_MPS = 5.0
 #: Headings beyond this (rad) mean the vehicle is moving across lanes.
 DRIFT_HEADING = 0.02
+
+# highway-env's other vehicles follow the Intelligent Driver Model with these
+# parameters (``IDMVehicle``); the jam distance is centre to centre.
+_IDM_ACC = 3.0
+_IDM_DEC = 5.0
+_IDM_JAM_M = 10.0
+_IDM_TIME_GAP_S = 1.5
+_IDM_MAX_DEC = 6.0
 
 
 @dataclass(frozen=True)
@@ -171,6 +184,47 @@ def other_speeds(vehicle: VehicleState, times: FloatArray, accel_horizon: float)
     return np.maximum(along + vehicle.acceleration * np.minimum(times, accel_horizon), 0.0)
 
 
+def car_following_braking(vehicle: VehicleState, leader: VehicleState) -> float | None:
+    """The braking (m/s², negative) the IDM gives ``vehicle`` when it is too close to ``leader``.
+
+    ``None`` when the gap is at least the IDM's desired gap, where the model asks
+    for little or no braking.
+    """
+    distance = leader.x - vehicle.x
+    closing = vehicle.speed - leader.speed
+    wanted = (
+        _IDM_JAM_M
+        + vehicle.speed * _IDM_TIME_GAP_S
+        + vehicle.speed * closing / (2.0 * math.sqrt(_IDM_ACC * _IDM_DEC))
+    )
+    if distance <= 0 or distance >= wanted:
+        return None
+    return max(-_IDM_ACC * (wanted / distance) ** 2, -_IDM_MAX_DEC)
+
+
+def anticipate_braking(scene: Scene) -> Scene:
+    """The scene with each other vehicle's acceleration lowered to the braking it is about to do.
+
+    A vehicle closer to its own leader (the ego included) than the IDM's desired
+    gap is expected to brake as the IDM says, up to 6 m/s², even when the scene
+    shows no deceleration yet (as at the first step of an episode).
+    """
+    by_lane: dict[int, list[VehicleState]] = {}
+    for v in [scene.ego, *scene.others]:
+        by_lane.setdefault(v.lane, []).append(v)
+    for lane in by_lane.values():
+        lane.sort(key=lambda v: v.x)
+    changed: list[VehicleState] = []
+    for v in scene.others:
+        lane = by_lane[v.lane]
+        i = next(k for k, u in enumerate(lane) if u is v)
+        braking = car_following_braking(v, lane[i + 1]) if i + 1 < len(lane) else None
+        if braking is not None and braking < v.acceleration:
+            v = v.model_copy(update={"acceleration": braking})
+        changed.append(v)
+    return scene.model_copy(update={"others": changed})
+
+
 def _lane_centre(scene: Scene, lane: int) -> float:
     return lane * scene.lane_width
 
@@ -264,6 +318,7 @@ def encounters(
     rear_brake_mps2: float,
     follower_brake_mps2: float | None = None,
     lanes: set[int] | None = None,
+    may_enter: Mapping[int, LaneSpan] | None = None,
 ) -> list[Encounter]:
     """Every vehicle that shares a lane with the ego during the forecast, with the gaps.
 
@@ -288,6 +343,9 @@ def encounters(
         follower_brake_mps2: deceleration (m/s²) of a vehicle already following the
             ego in its lane; defaults to ``rear_brake_mps2``.
         lanes: only these lanes, when given.
+        may_enter: extra lane spans, by vehicle id, for moves a vehicle has not
+            started but might make (a car two lanes over taking the lane the ego
+            is changing into).
     """
     ego = scene.ego
     horizon = float(times[-1])
@@ -296,6 +354,8 @@ def encounters(
         if other.id == ego.id or abs(other.x - ego.x) > perception_distance:
             continue
         occ = other_occupancy(scene, other, horizon)
+        if may_enter is not None and other.id in may_enter:
+            occ = (*occ, may_enter[other.id])
         for ego_span in ego_occ:
             if lanes is not None and ego_span.lane not in lanes:
                 continue

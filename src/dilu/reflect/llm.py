@@ -19,7 +19,7 @@ from dilu.decode import DECISION_PREFIX, FinalLineDecoder
 from dilu.errors import ConfigError, LLMError
 from dilu.llm.base import LLMClient
 from dilu.reflect.base import Reflection, Reflector, Rejection
-from dilu.reflect.blame import Judge, select_blamed_steps
+from dilu.reflect.blame import Judge, crash_step, select_blamed_steps
 from dilu.types import (
     Action,
     EpisodeResult,
@@ -312,13 +312,14 @@ class LLMReflector(Reflector):
         """The request for one blamed decision."""
         decision = step.decision
         assert decision.scenario is not None
-        crash_step = episode.steps[-1].step
-        later = [s.decision.action.name for s in episode.steps if s.step > step.step]
-        if crash_step == step.step:
+        last = crash_step(episode)
+        crash_at = last.step if last is not None else episode.steps[-1].step
+        later = [s.decision.action.name for s in episode.steps if step.step < s.step <= crash_at]
+        if crash_at == step.step:
             happened = "The ego car collided during this decision."
         else:
             happened = (
-                f"The ego car collided {crash_step - step.step} decision(s) later, "
+                f"The ego car collided {crash_at - step.step} decision(s) later, "
                 f"after taking {', '.join(later)}."
             )
         reasoning = decision.raw_text.strip() or "(the driver gave no reasoning)"
@@ -368,7 +369,7 @@ class LLMReflector(Reflector):
                     raw_text="\n---\n".join(texts),
                 )
             texts.append(completion.text)
-            checked = self._check(completion.text, step, allowed)
+            checked = self._check(completion.text, step)
             if isinstance(checked, ReflectionAnswer):
                 return self._accept(episode, step, checked, texts)
             problem = checked
@@ -401,9 +402,7 @@ class LLMReflector(Reflector):
         }
         return self.generation.model_copy(update={"json_schema": schema})
 
-    def _check(
-        self, text: str, step: StepRecord, allowed: Sequence[Action]
-    ) -> ReflectionAnswer | tuple[str, str]:
+    def _check(self, text: str, step: StepRecord) -> ReflectionAnswer | tuple[str, str]:
         try:
             answer = parse_reflection(text)
         except ValueError as exc:

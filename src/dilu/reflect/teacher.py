@@ -19,7 +19,11 @@ from dilu.decode import DECISION_PREFIX
 from dilu.errors import ConfigError
 from dilu.policy import Policy
 from dilu.reflect.forecast import (
+    DRIFT_HEADING,
     Encounter,
+    FloatArray,
+    LaneSpan,
+    anticipate_braking,
     ego_occupancy,
     ego_speeds,
     ego_target_lane,
@@ -83,6 +87,18 @@ class _Option:
     comfortable: bool
     prospect_mps: float
     gain_mps: float = 0.0
+    caution: SafetyAssessment | None = None
+
+    @property
+    def min_gap(self) -> float:
+        """The assessment's smallest gap, infinite when no vehicle shares a lane."""
+        gap = self.assessment.min_gap_m
+        return math.inf if gap is None else gap
+
+    @property
+    def cautious_safe(self) -> bool:
+        """Safe, and also clear of vehicles that might take the same gap."""
+        return self.assessment.safe and (self.caution is None or self.caution.safe)
 
 
 @dataclass(frozen=True)
@@ -146,6 +162,16 @@ class TeacherDriver(Policy):
             speed level.
         accel_horizon_s: how long (s) other vehicles are assumed to keep their
             current acceleration.
+        lane_change_gap_m: the forecast gap (m) the teacher's own lane changes
+            keep from every vehicle (plain safety asks only ``min_gap_m``).
+        far_lane_merge_s: the teacher's own lane changes also avoid vehicles two
+            lanes over, as if they entered the target lane this many seconds from
+            now (they may pick the same gap); ``None`` ignores them. This is
+            caution, not part of `assess`.
+        anticipate: expect a vehicle that is closer to its own leader than the
+            IDM's desired gap to brake as the IDM says (see
+            `dilu.reflect.forecast.anticipate_braking`), even before the scene
+            shows it.
         perception_distance: how far ahead and behind (m) vehicles are considered.
         time_step_s: time step of the forecasts (s).
 
@@ -165,7 +191,7 @@ class TeacherDriver(Policy):
         min_gap_m: float = 2.0,
         ttc_unsafe_s: float = 1.0,
         horizon_s: float = 5.0,
-        lane_change_s: float = 1.0,
+        lane_change_s: float = 0.5,
         rear_brake_mps2: float = 2.0,
         follower_brake_mps2: float = 4.0,
         rear_reaction_s: float = 0.5,
@@ -174,6 +200,9 @@ class TeacherDriver(Policy):
         prospect_horizon_s: float = 5.0,
         cruise_speed_mps: float | None = None,
         accel_horizon_s: float = 1.0,
+        lane_change_gap_m: float = 8.0,
+        far_lane_merge_s: float | None = 0.5,
+        anticipate: bool = True,
         perception_distance: float = 100.0,
         time_step_s: float = 0.1,
     ) -> None:
@@ -191,6 +220,7 @@ class TeacherDriver(Policy):
             "time_headway_s": time_headway_s,
             "comfort_gap_m": comfort_gap_m,
             "min_gap_m": min_gap_m,
+            "lane_change_gap_m": lane_change_gap_m,
             "ttc_unsafe_s": ttc_unsafe_s,
             "lane_change_s": lane_change_s,
             "rear_reaction_s": rear_reaction_s,
@@ -203,9 +233,14 @@ class TeacherDriver(Policy):
                 raise ConfigError(f"TeacherDriver {name} must be a positive number, got {value!r}")
         for name, value in non_negative.items():
             if not (math.isfinite(value) and value >= 0):
-                raise ConfigError(
-                    f"TeacherDriver {name} must be a number >= 0, got {value!r}"
-                )
+                raise ConfigError(f"TeacherDriver {name} must be a number >= 0, got {value!r}")
+        if far_lane_merge_s is not None and not (
+            math.isfinite(far_lane_merge_s) and far_lane_merge_s >= 0
+        ):
+            raise ConfigError(
+                f"TeacherDriver far_lane_merge_s must be a number >= 0 or None, "
+                f"got {far_lane_merge_s!r}"
+            )
         if cruise_speed_mps is not None and not cruise_speed_mps > 0:
             raise ConfigError(
                 f"TeacherDriver cruise_speed_mps must be a positive speed or None, "
@@ -231,6 +266,9 @@ class TeacherDriver(Policy):
         self.prospect_horizon_s = prospect_horizon_s
         self.cruise_speed_mps = cruise_speed_mps
         self.accel_horizon_s = accel_horizon_s
+        self.lane_change_gap_m = lane_change_gap_m
+        self.far_lane_merge_s = far_lane_merge_s
+        self.anticipate = anticipate
         self.perception_distance = perception_distance
         self.time_step_s = time_step_s
 
@@ -273,7 +311,7 @@ class TeacherDriver(Policy):
                 safe=False,
                 reason=f"{action.name} is not available here",
             )
-        return self._assess(scene, action)
+        return self._assess(self._expected(scene), action)
 
     def explain(self, scene: Scene, action: Action) -> str:
         """Step-by-step reasoning for taking ``action`` in ``scene``, in the DiLu style.
@@ -288,9 +326,13 @@ class TeacherDriver(Policy):
 
     # ------------------------------------------------------------------ forecasting
 
-    def _times(self, horizon: float) -> np.ndarray:
+    def _times(self, horizon: float) -> FloatArray:
         n = max(1, round(horizon / self.time_step_s))
-        return np.linspace(0.0, n * self.time_step_s, n + 1)
+        times: FloatArray = np.linspace(0.0, n * self.time_step_s, n + 1)
+        return times
+
+    def _expected(self, scene: Scene) -> Scene:
+        return anticipate_braking(scene) if self.anticipate else scene
 
     def _encounters(
         self,
@@ -301,12 +343,14 @@ class TeacherDriver(Policy):
         brake: bool,
         lanes: set[int] | None = None,
         first_target: float | None = None,
+        cautious: bool = False,
     ) -> list[Encounter]:
         times = self._times(horizon)
         _, occ = ego_occupancy(scene, action, horizon, self.lane_change_s)
         target = target_speed(scene, action) if first_target is None else first_target
         levels = scene.speed_levels
         v0 = scene.ego.speed * math.cos(scene.ego.heading)
+        may_enter = self._may_enter(scene, action, horizon) if cautious else None
         hold_v = ego_speeds(v0, target, levels, times, brake_after=None)
         front_v = ego_speeds(v0, target, levels, times, brake_after=1.0) if brake else hold_v
         return encounters(
@@ -323,11 +367,29 @@ class TeacherDriver(Policy):
             rear_brake_mps2=self.rear_brake_mps2,
             follower_brake_mps2=self.follower_brake_mps2,
             lanes=lanes,
+            may_enter=may_enter,
         )
 
-    def _assess(self, scene: Scene, action: Action) -> SafetyAssessment:
+    def _may_enter(self, scene: Scene, action: Action, horizon: float) -> dict[int, LaneSpan]:
+        """Vehicles two lanes over that could take the lane the ego changes into."""
+        if action not in _LANE_CHANGES or self.far_lane_merge_s is None:
+            return {}
+        settling = ego_target_lane(scene)
+        lane, _ = ego_occupancy(scene, action, horizon, self.lane_change_s)
+        if lane == settling:
+            return {}
+        far = lane + (lane - settling)
+        away = 1 if far > lane else -1
+        return {
+            v.id: LaneSpan(lane, self.far_lane_merge_s, horizon)
+            for v in scene.others
+            if v.lane == far and v.heading * away < DRIFT_HEADING
+        }
+
+    def _assess(self, scene: Scene, action: Action, *, cautious: bool = False) -> SafetyAssessment:
         lane, _ = ego_occupancy(scene, action, self.horizon_s, self.lane_change_s)
-        found = self._encounters(scene, action, self.horizon_s, brake=True)
+        found = self._encounters(scene, action, self.horizon_s, brake=True, cautious=cautious)
+        min_gap = self.lane_change_gap_m if cautious else self.min_gap_m
         if not found:
             return SafetyAssessment(
                 action=action,
@@ -343,7 +405,7 @@ class TeacherDriver(Policy):
         ttcs = [t for t in (e.min_ttc for e in staying) if t is not None]
         min_ttc = min(ttcs) if ttcs else None
         reason = ""
-        if worst.min_gap < self.min_gap_m:
+        if worst.min_gap < min_gap:
             reason = self._gap_reason(scene, worst)
         elif min_ttc is not None and min_ttc < self.ttc_unsafe_s:
             critical = min(
@@ -370,23 +432,27 @@ class TeacherDriver(Policy):
 
     def _gap_reason(self, scene: Scene, enc: Encounter) -> str:
         v = enc.vehicle
+        if v.lane != enc.lane and abs(v.heading) < DRIFT_HEADING:
+            return f"vehicle {v.id} in lane {v.lane} could move into lane {enc.lane} next to me"
         if enc.gaps[0] < 0:
             return f"vehicle {v.id} is alongside me in lane {enc.lane}"
         if enc.ahead:
             return (
-                f"I would come within {max(enc.min_gap, 0):.0f} m of vehicle {v.id} ahead "
-                f"in lane {enc.lane} even braking"
+                f"I would close to {max(enc.min_gap, 0):.0f} m behind vehicle {v.id} "
+                f"in lane {enc.lane} even braking a second later"
             )
         if enc.lane != scene.ego.lane:
             return (
-                f"vehicle {v.id} behind in lane {enc.lane} would have to brake harder than "
+                f"vehicle {v.id} behind in lane {enc.lane} would come within "
+                f"{max(enc.min_gap, 0):.0f} m unless it brakes harder than "
                 f"{self.rear_brake_mps2:g} m/s²"
             )
         return f"vehicle {v.id} behind would come within {max(enc.min_gap, 0):.0f} m"
 
-    def _wanted_gap(self, speed: np.ndarray, closing: np.ndarray) -> np.ndarray:
-        shed = np.maximum(closing, 0.0) ** 2 / (2.0 * self.comfort_brake_mps2)
-        return self.comfort_gap_m + self.time_headway_s * speed + shed
+    def _wanted_gap(self, speed: FloatArray, closing: FloatArray) -> FloatArray:
+        shed: FloatArray = np.maximum(closing, 0.0) ** 2 / (2.0 * self.comfort_brake_mps2)
+        wanted: FloatArray = self.comfort_gap_m + self.time_headway_s * speed + shed
+        return wanted
 
     def _comfortable(
         self, scene: Scene, action: Action, horizon: float, first_target: float | None = None
@@ -446,10 +512,9 @@ class TeacherDriver(Policy):
 
     # ------------------------------------------------------------------ rules
 
-    def _analyse(self, scene: Scene) -> _Analysis:
-        available = [a for a in scene.available_actions if a in Action.__members__.values()]
-        if not available:
-            available = [Action.IDLE]
+    def _analyse(self, observed: Scene) -> _Analysis:
+        scene = self._expected(observed)
+        available = list(scene.available_actions) or [Action.IDLE]
         settling = ego_target_lane(scene)
         options: dict[Action, _Option] = {}
         keep_prospect = self._prospect(scene, Action.IDLE)
@@ -463,7 +528,8 @@ class TeacherDriver(Policy):
                     - keep_prospect
                     - self.politeness * self._imposed_braking(scene, action)
                 )
-                options[action] = _Option(action, assessment, comfortable, prospect, gain)
+                caution = self._assess(scene, action, cautious=True)
+                options[action] = _Option(action, assessment, comfortable, prospect, gain, caution)
             else:
                 options[action] = _Option(action, assessment, comfortable, keep_prospect)
         keep = self._keep_choice(options)
@@ -488,25 +554,23 @@ class TeacherDriver(Policy):
         changes = [
             options[a]
             for a in _LANE_CHANGES
-            if a in options and options[a].assessment.safe and options[a].assessment.lane != settling
+            if a in options
+            and options[a].assessment.safe
+            and options[a].assessment.lane != settling
         ]
         if settled and keep is not Action.FASTER:
-            worth = [o for o in changes if o.gain_mps >= self.lane_gain_mps]
+            worth = [o for o in changes if o.cautious_safe and o.gain_mps >= self.lane_gain_mps]
             if worth:
-                return max(worth, key=lambda o: (o.gain_mps, o.assessment.min_gap_m or math.inf)).action
+                return max(worth, key=lambda o: (o.gain_mps, o.min_gap)).action
         if options[keep].assessment.safe:
             return keep
         if changes:
-            return max(changes, key=lambda o: o.assessment.min_gap_m or math.inf).action
+            return max(changes, key=lambda o: (o.cautious_safe, o.min_gap)).action
         safe = [o for o in options.values() if o.assessment.safe]
         if safe:
             order = {Action.SLOWER: 0, Action.IDLE: 1, Action.FASTER: 2}
             return min(safe, key=lambda o: order.get(o.action, 3)).action
-
-        def gap(o: _Option) -> float:
-            return o.assessment.min_gap_m if o.assessment.min_gap_m is not None else math.inf
-
-        return max(options.values(), key=gap).action
+        return max(options.values(), key=lambda o: o.min_gap).action
 
     def _leader(self, scene: Scene, lane: int) -> Encounter | None:
         ahead = [
@@ -523,10 +587,7 @@ class TeacherDriver(Policy):
     def _write(self, analysis: _Analysis, action: Action) -> str:
         scene = analysis.scene
         ego = scene.ego
-        lines = [
-            f"I am in lane {ego.lane} of {scene.lanes_count} (0 is the leftmost) "
-            f"at {ego.speed:.1f} m/s."
-        ]
+        lines = [f"I am in lane {ego.lane} of {scene.lanes_count} at {ego.speed:.1f} m/s."]
         if analysis.lane != ego.lane:
             lines[0] += f" I am still moving into lane {analysis.lane}."
         said: set[str] = set()
@@ -554,7 +615,9 @@ class TeacherDriver(Policy):
         if leader is None:
             return f"My lane is clear for {self.perception_distance:.0f} m ahead."
         v = leader.vehicle
-        where = "in my lane" if v.lane == analysis.lane else f"moving into my lane from lane {v.lane}"
+        where = (
+            "in my lane" if v.lane == analysis.lane else f"moving into my lane from lane {v.lane}"
+        )
         text = (
             f"Vehicle {v.id} is {max(float(leader.gaps[0]), 0):.0f} m ahead {where} "
             f"at {v.speed:.1f} m/s"
@@ -575,21 +638,22 @@ class TeacherDriver(Policy):
         slower = opts.get(Action.SLOWER)
         if faster is not None and faster.comfortable and faster.assessment.safe:
             return "Accelerating keeps a safe gap."
-        lead = "I am at my top speed" if faster is None else "Accelerating would cut my headway"
         if idle is not None and idle.comfortable and idle.assessment.safe:
             if faster is None:
-                return f"{lead}, and keeping it is safe."
-            return f"{lead} below {headway}; keeping my speed is safe."
+                return "I am at my top speed, and keeping it is safe."
+            return f"Accelerating would cut my headway below {headway}; keeping my speed is safe."
         if idle is not None and not idle.assessment.safe:
-            tail = "keeping my speed is unsafe" + self._because(idle.assessment.reason, said)
+            first = "Keeping my speed is unsafe" + self._because(idle.assessment.reason, said)
+        elif faster is None:
+            first = f"Keeping my top speed would cut my headway below {headway}"
         else:
-            tail = f"keeping my speed would cut my headway below {headway}"
+            first = f"Neither accelerating nor keeping my speed leaves a {headway} headway"
         if slower is not None and not slower.assessment.safe:
             return (
-                f"{lead}, {tail}; even slowing down is unsafe"
+                f"{first}; even slowing down is unsafe"
                 f"{self._because(slower.assessment.reason, said)}."
             )
-        return f"{lead}, and {tail}, so I should slow down."
+        return f"{first}, so I should slow down."
 
     def _change_sentence(self, analysis: _Analysis, change: Action, said: set[str]) -> str:
         scene = analysis.scene
@@ -605,6 +669,8 @@ class TeacherDriver(Policy):
             return f"Changing {side} is unsafe{self._because(a.reason, said)}."
         if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
             return f"Changing {side} must wait until my current lane change ends."
+        if not opt.cautious_safe and opt.caution is not None:
+            return f"Changing {side} is risky{self._because(opt.caution.reason, said)}."
         prospect = opt.prospect_mps
         here = analysis.options[analysis.keep].prospect_mps
         if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:

@@ -7,7 +7,7 @@ the teacher finds plainly unsafe.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from dataclasses import dataclass
 
 from dilu.describe.base import Descriptor
 from dilu.describe.highway import HighwayDescriptor
@@ -28,21 +28,31 @@ from dilu.types import (
 __all__ = ["TeacherReflector", "vet_correction"]
 
 
+@dataclass(frozen=True)
+class _Correction:
+    """The teacher's decision for a frame, and whether it judges that decision safe."""
+
+    decision: Decision
+    safe: bool
+
+
 class TeacherReflector(Reflector):
     """Corrects a crashed episode with the teacher's decisions and reasoning.
 
-    Blame follows `dilu.reflect.blame.select_blamed_steps`: over the last
-    ``lookback`` decisions up to the collision, a frame is blamed when the teacher
-    judges its action plainly unsafe (`TeacherDriver.assess`) or, with
-    ``blame_disagreement``, when the teacher would have chosen another action; the
-    collision step is blamed when no frame is, and the latest ``max_corrections``
-    blamed frames are kept.
+    Blame follows `dilu.reflect.blame.select_blamed_steps` with `judge`: over the
+    last ``lookback`` decisions up to the collision, a frame is blamed when the
+    teacher had a plainly safe action there and the action taken was either
+    plainly unsafe (`TeacherDriver.assess`) or, with ``blame_disagreement``, not
+    the teacher's choice. Frames where every action was already unsafe are not
+    blamed: the mistake came earlier. The collision step is blamed when no frame
+    is, and the latest ``max_corrections`` blamed frames are kept.
 
     Each blamed frame becomes a correction memory: the frame's scenario (the
     decision's own `ScenarioText`, or the descriptor's text for its scene), the
-    teacher's reasoning and action, and a one-sentence lesson. A frame where the
-    teacher would repeat the faulty action, or names one that is not available,
-    is rejected instead.
+    teacher's reasoning and action, and a one-sentence lesson. A frame is
+    rejected instead when the teacher would repeat the faulty action
+    (``repeats-faulty-action``), names an action that is not available
+    (``unavailable-action``) or finds no safe action there (``no-safe-action``).
 
     Args:
         teacher: the expert; a default `TeacherDriver` if omitted.
@@ -60,7 +70,7 @@ class TeacherReflector(Reflector):
         teacher: TeacherDriver | None = None,
         *,
         descriptor: Descriptor | None = None,
-        lookback: int = 3,
+        lookback: int = 5,
         max_corrections: int = 2,
         blame_disagreement: bool = True,
     ) -> None:
@@ -81,14 +91,20 @@ class TeacherReflector(Reflector):
         )
 
     def judge(self, step: StepRecord) -> bool:
-        """Whether ``step``'s action is to blame: plainly unsafe, or not what the teacher would do."""
-        return self._faulty(step, lambda: self.teacher.decide(step.scene).action)
+        """Whether ``step``'s action is to blame (the rule above); usable as a blame `Judge`."""
+        return self._faulty(step, self._correction(step))
 
-    def _faulty(self, step: StepRecord, teacher_action: Callable[[], Action]) -> bool:
+    def _correction(self, step: StepRecord) -> _Correction:
+        decision = self.teacher.decide(step.scene)
+        return _Correction(decision, self.teacher.assess(step.scene, decision.action).safe)
+
+    def _faulty(self, step: StepRecord, correction: _Correction) -> bool:
+        if not correction.safe:
+            return False
         action = step.decision.action
         if not self.teacher.assess(step.scene, action).safe:
             return True
-        return self.blame_disagreement and teacher_action() is not action
+        return self.blame_disagreement and correction.decision.action is not action
 
     def reflect(self, episode: EpisodeResult) -> Reflection:
         """Return the teacher's corrections for ``episode`` (none when it did not crash)."""
@@ -96,47 +112,55 @@ class TeacherReflector(Reflector):
         last = crash_step(episode)
         if last is None:
             return result
-        decisions: dict[int, Decision] = {}
+        corrections: dict[int, _Correction] = {}
 
-        def teacher_decision(step: StepRecord) -> Decision:
-            if step.step not in decisions:
-                decisions[step.step] = self.teacher.decide(step.scene)
-            return decisions[step.step]
-
-        def judge(step: StepRecord) -> bool:
-            return self._faulty(step, lambda: teacher_decision(step).action)
+        def correction_of(step: StepRecord) -> _Correction:
+            if step.step not in corrections:
+                corrections[step.step] = self._correction(step)
+            return corrections[step.step]
 
         result.blamed_steps = select_blamed_steps(
-            episode, lookback=self.lookback, judge=judge, limit=self.max_corrections
+            episode,
+            lookback=self.lookback,
+            judge=lambda step: self._faulty(step, correction_of(step)),
+            limit=self.max_corrections,
         )
         by_index = {s.step: s for s in episode.steps}
         for index in result.blamed_steps:
             step = by_index[index]
-            correction = teacher_decision(step)
+            correction = correction_of(step)
             rejection = self._rejection(step, correction)
             if rejection is not None:
                 result.rejected.append(rejection)
                 continue
             result.experiences.append(
-                self._experience(episode, step, correction, last.step - step.step)
+                self._experience(episode, step, correction.decision, last.step - step.step)
             )
         return result
 
-    def _rejection(self, step: StepRecord, correction: Decision) -> Rejection | None:
+    def _rejection(self, step: StepRecord, correction: _Correction) -> Rejection | None:
         faulty = step.decision.action
-        if correction.action is faulty:
+        decision = correction.decision
+        if decision.action is faulty:
             return Rejection(
                 step=step.step,
                 reason="repeats-faulty-action",
                 detail=f"the teacher would also choose {faulty.name} here",
-                raw_text=correction.raw_text,
+                raw_text=decision.raw_text,
             )
-        if correction.action not in step.scene.available_actions:
+        if decision.action not in step.scene.available_actions:
             return Rejection(
                 step=step.step,
                 reason="unavailable-action",
-                detail=f"{correction.action.name} is not available in this frame",
-                raw_text=correction.raw_text,
+                detail=f"{decision.action.name} is not available in this frame",
+                raw_text=decision.raw_text,
+            )
+        if not correction.safe:
+            return Rejection(
+                step=step.step,
+                reason="no-safe-action",
+                detail="the teacher finds every action unsafe here; the mistake came earlier",
+                raw_text=decision.raw_text,
             )
         return None
 
@@ -168,7 +192,7 @@ class TeacherReflector(Reflector):
         verdict = self.teacher.assess(step.scene, faulty)
         better = f"{corrected.name} ({corrected.meaning}) was the safe choice."
         if not verdict.safe:
-            return f"{faulty.name} was unsafe here because {verdict.reason}; {better}"
+            return f"{faulty.name} was unsafe here, since {verdict.reason}; {better}"
         when = (
             "in this very step"
             if before_crash == 0

@@ -356,8 +356,16 @@ class TrajectoryImporter:
         Experiences come recording by recording, in frame order.
 
         Raises:
-            ConfigError: a file is malformed, or none of the requested tracks exists.
+            ConfigError: a file is malformed, two recordings share a name, or none of the
+                requested tracks exists.
         """
+        names = Counter(r.meta.recording for r in recordings)
+        repeated = sorted(name for name, n in names.items() if n > 1)
+        if repeated:
+            raise ConfigError(
+                f"several recordings are named {repeated}; each needs its own name "
+                "(the recording meta's id, or the tracks file's prefix)"
+            )
         observed = [d for recording in recordings for d in self.observe(recording)]
         if self.options.tracks is not None and not observed:
             raise ConfigError(
