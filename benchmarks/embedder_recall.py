@@ -133,6 +133,11 @@ def random_baseline(memory_actions, query_actions, ks, rng, trials=20):
                 hits.append(a in pick)
                 votes.append(Counter(pick.tolist()).most_common(1)[0][0] == a)
         out[k] = (float(np.mean(hits)), float(np.mean(votes)))
+    # A random memory has the query's action with the memory's share of that action.
+    shares = {a: np.mean(memory_actions == a) for a in np.unique(query_actions)}
+    out["balanced1"] = float(np.mean(list(shares.values())))
+    p_slower = np.mean(memory_actions == int(Action.SLOWER))
+    out["slower@3"] = float(1 - (1 - p_slower) ** 3)
     return out
 
 

@@ -3,13 +3,14 @@
 Runs the same 16 DiLu episodes (zero-shot, OpenAI-compatible client) against a local
 server that takes 1 s per answer: one after another (sequential runner), all at once
 on threads of one process (thread runner, 16 workers), and all at once on 2
-processes of 8 threads each (process runner). It prints the wall times and the
-speed-ups over the sequential run, and checks that the records of every run are
-identical (timing fields aside).
+processes of 8 threads each (process runner, forked so that starting them is cheap).
+It prints the wall times and the speed-ups over the sequential run, and checks that
+the records of every run are identical (timing fields aside).
 
 With threads only, environment steps and scene descriptions of all episodes share
 one core (the interpreter lock), which caps the gain at about 16 (1 + c) / (1 + 16 c)
-for c seconds of CPU per decision; processes of threads lift that cap.
+for c seconds of CPU per decision; processes of threads lift that cap where cores
+are free.
 
 The server (`dilu.testing.FakeOpenAIServer`) runs in its own process, as a real one
 would, so its threads do not compete with the episodes for the interpreter lock.
@@ -29,7 +30,7 @@ import time
 from multiprocessing.connection import Connection
 
 from dilu.config import PROTOCOL_SEEDS, HighwaySetting
-from dilu.eval import AgentSpec, OpenAILLMSpec, evaluate
+from dilu.eval import AgentSpec, OpenAILLMSpec, ProcessRunner, evaluate
 from dilu.testing.openai_server import FakeOpenAIServer
 
 # Not the protocol seeds: a benchmark must not look at them.
@@ -78,7 +79,7 @@ def main() -> None:
     runs = {
         "sequential": {"runner": "sequential"},
         "thread": {"runner": "thread", "workers": args.episodes},
-        "process": {"runner": "process", "workers": 2, "threads": half},
+        "process": {"runner": ProcessRunner(2, half, start_method="fork")},
     }
     timings = {}
     reports = {}

@@ -13,6 +13,7 @@ from dilu.eval import (
     AgentSpec,
     EvaluationReport,
     ProcessRunner,
+    RunnerSpec,
     ScriptedLLMSpec,
     ThreadRunner,
     VideoSpec,
@@ -138,6 +139,17 @@ def test_resume_skips_recorded_episodes(tmp_path: Path) -> None:
     assert calls[-1] == ("idle", 404) and len(calls) == 6
 
 
+def test_report_only_runs_nothing(tmp_path: Path) -> None:
+    evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
+    teacher = AgentSpec(name="teacher", kind="teacher")
+    report = evaluate(
+        [IDLE, teacher], TINY, SEEDS, env_factory=tiny_env, output=tmp_path, run=False
+    )
+    assert [r.key for r in report.records] == [("idle", "tiny", 101), ("idle", "tiny", 202)]
+    assert report.notes == ["Partial: 4 of 6 episodes are not recorded yet (idle: 1, teacher: 3)."]
+    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2
+
+
 def test_resume_refuses_another_experiment_under_the_same_name(tmp_path: Path) -> None:
     evaluate(IDLE, TINY, SEEDS[:1], env_factory=tiny_env, output=tmp_path)
     faster = AgentSpec(name="idle", kind="teacher")
@@ -255,6 +267,23 @@ def test_make_runner() -> None:
         make_runner("thread", 2, threads=2)
     with pytest.raises(ConfigError, match="threads must be at least 1"):
         make_runner("process", 2, threads=0)
+
+
+def test_process_runner_options() -> None:
+    with pytest.raises(ConfigError, match="start_method 'teleport'"):
+        ProcessRunner(2, start_method="teleport")
+    spec = RunnerSpec(kind="process", workers=3, threads=2, start_method="fork")
+    runner = spec.runner()
+    assert isinstance(runner, ProcessRunner)
+    assert (runner.workers, runner.threads, runner.start_method) == (3, 2, "fork")
+    assert isinstance(RunnerSpec(kind="thread", workers=4).runner(), ThreadRunner)
+
+
+def test_forked_processes_with_threads_match_sequential() -> None:
+    one = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env)
+    runner = ProcessRunner(2, threads=2, start_method="fork")
+    two = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, runner=runner)
+    assert _comparable(one) == _comparable(two)
 
 
 def test_ray_runner_names_its_extra(monkeypatch: pytest.MonkeyPatch) -> None:

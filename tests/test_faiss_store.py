@@ -157,7 +157,9 @@ def test_ivf_index_switches_on_saves_and_searches(tmp_path):
     n, dim = MIN_IVF_TRAIN + 1000, 32
     vectors = _clustered(n, dim)
     experiences = _bulk(n)
-    store = FaissMemoryStore(HashingEmbedder(dim), index="auto", approximate_threshold=MIN_IVF_TRAIN)
+    store = FaissMemoryStore(
+        HashingEmbedder(dim), index="auto", approximate_threshold=MIN_IVF_TRAIN
+    )
     store.add(experiences[:1000], vectors=vectors[:1000])
     assert store.index_kind == "flat"
     store.add(experiences[1000:], vectors=vectors[1000:])

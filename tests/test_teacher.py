@@ -388,6 +388,7 @@ def test_vet_correction_refuses_what_the_teacher_finds_unsafe(teacher: TeacherDr
 # ---------------------------------------------------------------- real environment
 
 
+@pytest.mark.slow
 def test_teacher_drives_highway_fast() -> None:
     env = HighwayEnvironment.from_options(
         env_id="highway-fast-v0", simulation_frequency=5, vehicles_count=20

@@ -77,6 +77,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="SEED",
         help="write a video of every episode with these seeds",
     )
+    p.add_argument(
+        "--report-only",
+        action="store_true",
+        help="run nothing: rewrite the report and plots from the episodes recorded so far",
+    )
     p.add_argument("--quiet", action="store_true", help="print only the final table")
     p.set_defaults(func=run)
 
@@ -130,6 +135,7 @@ def run(args: argparse.Namespace) -> int:
         workers=args.workers,
         threads=args.threads,
         agents=args.agents,
+        run=not args.report_only,
         progress=progress,
     )
     print(report.to_markdown())

@@ -25,6 +25,7 @@ from dilu.eval.report import AgentInfo, Detail, fingerprint
 from dilu.types import ExperienceKind
 
 if TYPE_CHECKING:
+    from dilu.eval.runner import Runner
     from dilu.llm.base import LLMClient
     from dilu.memory.base import MemoryStore
     from dilu.policy import Policy
@@ -149,6 +150,17 @@ class OpenAILLMSpec(_Spec):
 
 _shared_lock = threading.Lock()
 _shared_clients: dict[OpenAILLMSpec, LLMClient] = {}
+
+
+def _forget_shared_clients() -> None:
+    # A forked child must not use its parent's open connections; it makes its own.
+    global _shared_lock
+    _shared_lock = threading.Lock()
+    _shared_clients.clear()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_shared_clients)
 
 
 def is_shared_client(llm: object) -> bool:
@@ -352,11 +364,21 @@ class RunnerSpec(_Spec):
             calls overlap), ``process`` (a local process pool) or ``ray``.
         workers: concurrent episodes (processes, for the process runner).
         threads: concurrent episodes per process (process runner only).
+        start_method: how the process runner starts processes: ``spawn`` (clean,
+            seconds each), ``fork`` (milliseconds; only when nothing else runs
+            threads in this process) or ``forkserver``.
     """
 
     kind: RunnerKind = "process"
     workers: int = Field(2, ge=1)
     threads: int = Field(1, ge=1)
+    start_method: Literal["spawn", "fork", "forkserver"] = "spawn"
+
+    def runner(self) -> Runner:
+        """The runner this spec describes."""
+        from dilu.eval.runner import make_runner
+
+        return make_runner(self.kind, self.workers, self.threads, self.start_method)
 
 
 class VideoSpec(_Spec):

@@ -15,7 +15,7 @@ from pathlib import Path
 
 from dilu.config import PROTOCOL_SEEDS, SETTINGS, HighwaySetting, resolve_setting
 from dilu.errors import ConfigError, MissingDependencyError
-from dilu.eval.config import AgentSpec, ExperimentConfig, VideoSpec
+from dilu.eval.config import AgentSpec, ExperimentConfig, RunnerSpec, VideoSpec
 from dilu.eval.output import RunDirectory
 from dilu.eval.report import (
     AgentInfo,
@@ -64,6 +64,7 @@ def evaluate(
     videos: VideoSelection | None = None,
     notes: Iterable[str] = (),
     retry_errors: bool = True,
+    run: bool = True,
     progress: Callable[[EpisodeRecord], None] | None = None,
 ) -> EvaluationReport:
     """Run every agent on every setting with every seed, one episode each, and report.
@@ -90,6 +91,8 @@ def evaluate(
         videos: which episodes get a video in ``output/videos`` (needs ``output``).
         notes: statements to carry into the report.
         retry_errors: rerun recorded episodes whose outcome was ``error``.
+        run: with ``False``, run nothing and report the episodes ``output`` already
+            holds (a note says how many are missing).
         progress: called with each new record as it arrives.
 
     Returns:
@@ -141,17 +144,31 @@ def evaluate(
 
     done: dict[EpisodeKey, EpisodeRecord] = {}
     if run_dir is not None:
-        done = _reusable(run_dir.episodes.load(), tasks, retry_errors)
+        done = _reusable(run_dir.episodes.load(), tasks, retry_errors and run)
         if done:
             logger.info("resuming: %d of %d episodes already recorded", len(done), len(tasks))
     todo = [t for t in tasks if _key(t) not in done]
-    for record in chosen_runner.run(todo):
-        if run_dir is not None:
-            run_dir.episodes.append(record)
-        done[record.key] = record
-        if progress is not None:
-            progress(record)
-    return EvaluationReport(records=[done[_key(t)] for t in tasks], notes=list(notes))
+    notes = list(notes)
+    if run:
+        for record in chosen_runner.run(todo):
+            if run_dir is not None:
+                run_dir.episodes.append(record)
+            done[record.key] = record
+            if progress is not None:
+                progress(record)
+    elif todo:
+        notes.append(
+            f"Partial: {len(todo)} of {len(tasks)} episodes are not recorded yet "
+            f"({_missing_summary(todo)})."
+        )
+    return EvaluationReport(records=[done[_key(t)] for t in tasks if _key(t) in done], notes=notes)
+
+
+def _missing_summary(todo: Sequence[EpisodeTask]) -> str:
+    counts: dict[str, int] = {}
+    for task in todo:
+        counts[task.info.name] = counts.get(task.info.name, 0) + 1
+    return ", ".join(f"{name}: {n}" for name, n in counts.items())
 
 
 def run_experiment(
@@ -163,6 +180,7 @@ def run_experiment(
     workers: int | None = None,
     threads: int | None = None,
     agents: Sequence[str] | None = None,
+    run: bool = True,
     progress: Callable[[EpisodeRecord], None] | None = None,
 ) -> EvaluationReport:
     """Run an experiment config into ``output`` and write its report and plots there.
@@ -178,6 +196,7 @@ def run_experiment(
         threads: overrides the config's threads per process.
         agents: run only the agents (baselines included) with these names; the
             report then covers only them.
+        run: with ``False``, run nothing: report (and plot) what ``output`` holds.
         progress: called with each new record.
 
     Raises:
@@ -210,18 +229,27 @@ def run_experiment(
         notes.append(f"Episodes stopped after at most {config.max_steps} decisions.")
     if any(s.llm is not None and s.llm.kind == "scripted" for s in specs):
         notes.append("Scripted models answer from a fixed script: these numbers measure nothing.")
+    overrides = {
+        k: v
+        for k, v in {"kind": runner, "workers": workers, "threads": threads}.items()
+        if v is not None and not isinstance(v, Runner)
+    }
+    chosen = (
+        runner
+        if isinstance(runner, Runner)
+        else RunnerSpec.model_validate({**config.runner.model_dump(), **overrides}).runner()
+    )
     report = evaluate(
         specs,
         config.resolved_settings(),
         config.seeds,
         max_steps=config.max_steps,
-        runner=runner if runner is not None else config.runner.kind,
-        workers=workers if workers is not None else config.runner.workers,
-        threads=threads if threads is not None else config.runner.threads,
+        runner=chosen,
         output=run_dir.root,
         detail=config.detail,
         videos=config.videos,
         notes=notes,
+        run=run,
         progress=progress,
     )
     if config.plots:

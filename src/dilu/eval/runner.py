@@ -225,7 +225,7 @@ class ThreadRunner(_PoolRunner):
 
 
 class ProcessRunner(_PoolRunner):
-    """Runs episodes on a local process pool (``spawn`` start method).
+    """Runs episodes on a local process pool.
 
     With ``threads`` = 1 each of the ``workers`` processes runs one episode at a
     time. With more, the tasks are dealt out to the processes in turn and each
@@ -234,24 +234,39 @@ class ProcessRunner(_PoolRunner):
     Agent and environment factories must be picklable (an `AgentSpec`, a
     module-level function).
 
+    ``start_method`` ``"spawn"`` (the default) starts clean interpreters, which
+    import dilu afresh (seconds each); ``"fork"`` (POSIX) starts in milliseconds but
+    is only safe when this process runs no other threads, such as a notebook kernel's
+    or an in-process server's.
+
     Args:
         workers: processes.
         threads: concurrent episodes per process.
+        start_method: ``"spawn"``, ``"fork"`` or ``"forkserver"``.
     """
 
     kind = "process"
 
-    def __init__(self, workers: int = 1, threads: int = 1) -> None:
+    def __init__(self, workers: int = 1, threads: int = 1, start_method: str = "spawn") -> None:
         super().__init__(workers)
         if threads < 1:
             raise ConfigError(f"threads must be at least 1, got {threads}")
+        if start_method not in multiprocessing.get_all_start_methods():
+            raise ConfigError(
+                f"start_method {start_method!r} is not available here; use one of "
+                f"{multiprocessing.get_all_start_methods()}"
+            )
         self.threads = threads
+        self.start_method = start_method
 
     def __repr__(self) -> str:
-        return f"ProcessRunner(workers={self.workers}, threads={self.threads})"
+        return (
+            f"ProcessRunner(workers={self.workers}, threads={self.threads}, "
+            f"start_method={self.start_method!r})"
+        )
 
     def _executor(self) -> cf.Executor:
-        context = multiprocessing.get_context("spawn")
+        context = multiprocessing.get_context(self.start_method)
         return cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
 
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
@@ -261,7 +276,7 @@ class ProcessRunner(_PoolRunner):
             return
         if not tasks:
             return
-        context = multiprocessing.get_context("spawn")
+        context = multiprocessing.get_context(self.start_method)
         results: Any = context.Queue()
         executor = cf.ProcessPoolExecutor(
             max_workers=self.workers,
@@ -359,11 +374,16 @@ _RUNNERS: dict[str, type[Runner]] = {
 }
 
 
-def make_runner(kind: str | Runner = "sequential", workers: int = 1, threads: int = 1) -> Runner:
+def make_runner(
+    kind: str | Runner = "sequential",
+    workers: int = 1,
+    threads: int = 1,
+    start_method: str = "spawn",
+) -> Runner:
     """The runner named ``kind`` (``sequential``, ``thread``, ``process`` or ``ray``).
 
     A `Runner` instance passes through unchanged. ``threads`` (episodes at once per
-    process) applies to the process runner only.
+    process) and ``start_method`` apply to the process runner only.
 
     Raises:
         ConfigError: the kind is unknown, or ``workers`` or ``threads`` is below 1.
@@ -376,7 +396,7 @@ def make_runner(kind: str | Runner = "sequential", workers: int = 1, threads: in
     if cls is None:
         raise ConfigError(f"unknown runner {kind!r}: use one of {sorted(_RUNNERS)}")
     if cls is ProcessRunner:
-        return ProcessRunner(workers, threads)
+        return ProcessRunner(workers, threads, start_method)
     if threads != 1:
         raise ConfigError(f"threads applies to the process runner only, not to {kind!r}")
     return cls(workers)

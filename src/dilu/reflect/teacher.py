@@ -117,8 +117,8 @@ class TeacherDriver(Policy):
     Each decision forecasts every available action ``horizon_s`` seconds ahead
     (see `dilu.reflect.forecast`): the ego tracks the action's target speed for one
     decision, then brakes one level a second if it must; other vehicles keep their
-    acceleration briefly, then their speed, and finish the lane changes their
-    headings show.
+    acceleration briefly (or brake as the IDM predicts when they follow too
+    closely), then their speed, and finish the lane changes their headings show.
 
     Rules, in order:
 
@@ -126,15 +126,16 @@ class TeacherDriver(Policy):
        whoever will be ahead (``comfort_gap_m`` + ``time_headway_s`` × speed + the
        distance needed to shed the closing speed at ``comfort_brake_mps2``) over
        ``comfort_horizon_s``; else keep speed if that does; else slow down.
-    2. Changing lanes (in the spirit of MOBIL): only when the ego is not already
-       changing lanes, the change is plainly safe (no vehicle alongside, the lane
-       left behind and the new lane keep ``min_gap_m``, and the new follower need
-       not brake harder than ``rear_brake_mps2``), and the speed the new lane
-       allows beats the current lane's by ``lane_gain_mps``, after a politeness
-       charge of ``politeness`` × the braking imposed on the new follower.
-    3. Safety first: when the lane-keeping choice is plainly unsafe, a plainly
-       safe lane change or any other plainly safe action replaces it; when nothing
-       is safe, the action with the largest forecast gap.
+    2. Changing lanes (in the spirit of MOBIL): only when not accelerating and not
+       already changing lanes, when the forecast keeps ``lane_change_gap_m`` from
+       every vehicle in both lanes (vehicles two lanes over included, and the new
+       follower braking no harder than ``rear_brake_mps2``), and when the speed
+       the new lane allows beats the current lane's by ``lane_gain_mps`` after a
+       politeness charge of ``politeness`` × the braking imposed on the new
+       follower.
+    3. Safety first: when the lane-keeping choice is plainly unsafe (`assess`), a
+       plainly safe lane change or any other plainly safe action replaces it; when
+       nothing is safe, the action with the largest forecast gap.
 
     Args:
         time_headway_s: wanted time gap to the vehicle ahead (s).

@@ -255,8 +255,8 @@ def check_memory_store(
     got = store.add([moved, newcomer])
     _expect(got == [base[4].id, "newcomer"], "rekey", f"a re-keyed batch returned {got}")
     _expect(len(store) == size + 1, "rekey", "a freed key was not given to the newcomer")
-    back = store.get(base[4].id)
-    _expect(back is not None and back.key == moved.key, "rekey", "the moved key was lost")
+    rekeyed = store.get(base[4].id)
+    _expect(rekeyed is not None and rekeyed.key == moved.key, "rekey", "the moved key was lost")
     _expect(store.get("newcomer") == newcomer, "rekey", "the newcomer was not stored as given")
     passed.append("rekey")
 
