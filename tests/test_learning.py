@@ -663,6 +663,8 @@ def test_cli_staged_mode_writes_the_staged_store_only(tmp_path: Path) -> None:
         (["--seeds", "1", "--staged-out", "x"], "only used with --mode staged"),
         (["--seeds", "1", "--llm-threads", "1"], "--llm-threads"),
         (["--seeds", "1", "--max-steps", "0"], "--max-steps"),
+        (["--seeds", "1", "--success-max", "0"], "--success-max"),
+        (["--seeds", "1", "--success-every", "0", "--no-success-on-change"], "--no-success"),
     ],
 )
 def test_cli_bad_arguments(

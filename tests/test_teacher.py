@@ -38,7 +38,7 @@ LANE_WIDTH = 4.0
 
 def car(vid: int, lane: int, x: float, speed: float, **kw: float) -> VehicleState:
     """A vehicle centred in its lane, heading along the road unless told otherwise."""
-    return VehicleState(id=vid, lane=lane, x=x, y=lane * LANE_WIDTH, speed=speed, **kw)  # type: ignore[arg-type]
+    return VehicleState(id=vid, lane=lane, x=x, y=lane * LANE_WIDTH, speed=speed, **kw)
 
 
 def make_scene(

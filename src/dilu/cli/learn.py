@@ -99,6 +99,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="do not also keep the frames where the decision changed",
     )
+    p.add_argument(
+        "--success-max",
+        type=int,
+        default=None,
+        help="keep at most N success frames per episode, evenly spread (default: no limit)",
+    )
     p.add_argument("--no-success", action="store_true", help="keep no success memories")
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
     p.add_argument(
@@ -201,6 +207,13 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
     if args.success_every < 0:
         raise ConfigError(f"--success-every must be 0 or more, got {args.success_every}")
+    if args.success_max is not None and args.success_max < 1:
+        raise ConfigError(f"--success-max must be at least 1, got {args.success_max}")
+    if args.success_every == 0 and args.no_success_on_change and not args.no_success:
+        raise ConfigError(
+            "--success-every 0 with --no-success-on-change selects no frame; "
+            "use --no-success to keep no success memories"
+        )
     if args.mode == "staged" and not args.staged_out:
         raise ConfigError("--mode staged needs --staged-out DIR, the folder to stage memories in")
     if args.mode == "live" and args.staged_out:
@@ -216,7 +229,9 @@ def run(args: argparse.Namespace) -> int:
     sampler = None
     if not args.no_success:
         sampler = SuccessSampler(
-            every=args.success_every or None, on_change=not args.no_success_on_change
+            every=args.success_every or None,
+            on_change=not args.no_success_on_change,
+            max_per_episode=args.success_max,
         )
 
     llm = _build_llm(args)

@@ -73,6 +73,8 @@ def plot_success_steps(report: EvaluationReport) -> Any:
         labels: list[str] = []
         x = 0.0
         width = 0.8 / max(len(shots), 1)
+        # Boxes standing on fewer episodes than the fullest one say how many.
+        full = max((len(report.select(a, setting)) for a in report.agents), default=0)
         for size in sizes:
             group = [r for r in grid if r.agent.memory_size == size]
             present = [k for k in shots if any(r.agent.shots == k for r in group)] or [0]
@@ -89,14 +91,16 @@ def plot_success_steps(report: EvaluationReport) -> Any:
                     else _OTHER_COLOUR
                 )
             ticks.append(x)
-            labels.append(f"memory {size}")
+            fewest = min(len([r for r in group if (r.agent.shots or 0) == k]) for k in present)
+            labels.append(f"memory {size}" + (f"\n(n={fewest})" if fewest < full else ""))
             x += 1.0
         for agent in dict.fromkeys(r.agent.name for r in others):
-            data.append([r.success_steps for r in others if r.agent.name == agent])
+            values = [r.success_steps for r in others if r.agent.name == agent]
+            data.append(values)
             positions.append(x)
             colours.append(_OTHER_COLOUR)
             ticks.append(x)
-            labels.append(agent)
+            labels.append(agent + (f"\n(n={len(values)})" if len(values) < full else ""))
             x += 1.0
         if data:
             boxes = ax.boxplot(
@@ -151,16 +155,24 @@ def plot_success_rate(report: EvaluationReport) -> Any:
     fig = _figure(max(6.0, 1.2 + 0.45 * len(agents) * max(len(settings), 1)), 4.5)
     ax = fig.add_subplot()
     width = 0.8 / max(len(agents), 1)
+    counts = [len(report.select(a, st)) for a in agents for st in settings]
+    full = max(counts, default=0)
     for i, agent in enumerate(agents):
-        rates = []
-        xs = []
+        rates: list[float] = []
+        xs: list[float] = []
+        labels: list[str] = []
         for j, setting in enumerate(settings):
             records = report.select(agent, setting)
             if records:
-                rates.append(100.0 * sum(r.succeeded for r in records) / len(records))
+                rate = 100.0 * sum(r.succeeded for r in records) / len(records)
+                rates.append(rate)
                 xs.append(j - 0.4 + width * (i + 0.5))
+                # Say how few episodes a bar stands on when coverage is partial.
+                labels.append(
+                    f"{rate:.0f}" + (f"\nn={len(records)}" if len(records) < full else "")
+                )
         bars = ax.bar(xs, rates, width * 0.95, label=agent, color=_PALETTE[i % len(_PALETTE)])
-        ax.bar_label(bars, fmt="%.0f", fontsize="x-small", padding=1)
+        ax.bar_label(bars, labels=labels, fontsize="x-small", padding=1)
     ax.set_xticks(range(len(settings)), settings)
     ax.set_ylim(0, 110)
     ax.set_ylabel("success rate (%)")

@@ -4,7 +4,7 @@ The teacher judges an action by forecasting a few seconds ahead: the ego tracks 
 target speed through a first-order lag, as highway-env's meta-actions do, and every
 other vehicle keeps its current acceleration briefly, then its speed, and finishes
 the lane change its heading shows. Lane centres are at ``y = lane * lane_width``,
-the convention of `dilu.types.Scene` producers.
+the convention of the scene producers (highway-env, the trajectory loader).
 """
 
 from __future__ import annotations
@@ -24,12 +24,12 @@ __all__ = [
     "FloatArray",
     "LaneSpan",
     "Occupancy",
-    "ego_occupancy",
-    "ego_target_lane",
-    "encounters",
     "anticipate_braking",
     "car_following_braking",
+    "ego_occupancy",
     "ego_speeds",
+    "ego_target_lane",
+    "encounters",
     "level_index",
     "other_occupancy",
     "other_speeds",
