@@ -55,9 +55,11 @@ nav:
       - Learning: learning.md
       - The embedded LLM: embedded-llm.md
       - Memory from trajectories: trajectories.md
+      - The teacher: teacher.md
   - Examples: examples.md
   - Command line: cli.md
   - Evaluation:
       - Protocol: protocol.md
       - Evaluating drivers: evaluation.md
+      - Results: results.md
   - API reference: api.md

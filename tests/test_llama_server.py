@@ -47,9 +47,12 @@ def _free_port() -> int:
 
 @pytest.fixture(scope="module")
 def model_path() -> Path:
-    from dilu.llm.models import default_model_path
+    # SmolLM2 ships a chat template, which the server applies exactly as the embedded
+    # client does; the default Gemma base model has none, and the server would fall back
+    # to a format of its own.
+    from dilu.llm.models import packaged_model_path
 
-    return default_model_path()
+    return packaged_model_path("smollm2-135m")
 
 
 @pytest.fixture(scope="module")

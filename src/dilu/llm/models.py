@@ -257,7 +257,7 @@ PACKAGED_MODELS: Mapping[str, PackagedModel] = MappingProxyType(
 )
 """The models dilu can load by name, without a path."""
 
-DEFAULT_MODEL = "smollm2-135m"
+DEFAULT_MODEL = "gemma3-270m"
 """The embedded default, chosen by measurement (see docs/embedded-llm.md)."""
 
 

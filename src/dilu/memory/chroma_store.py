@@ -252,6 +252,8 @@ class ChromaMemoryStore(MemoryStore):
         return out
 
     def _lookup_ids(self, ids: list[str]) -> dict[str, int]:
+        if not ids:
+            return {}
         page = self._col.get(ids=list(dict.fromkeys(ids)), include=["metadatas"])
         metas = page["metadatas"] or []
         return {i: int((m or {})["seq"]) for i, m in zip(page["ids"], metas, strict=True)}

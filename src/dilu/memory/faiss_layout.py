@@ -20,6 +20,7 @@ old manifest still finds its files.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -27,6 +28,7 @@ import re
 import secrets
 import shutil
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Literal
@@ -417,34 +419,51 @@ def read_generation(
             raise MemoryCorruptError(
                 f"{path} has {size} bytes, the manifest says {entry.bytes}; the file is damaged"
             )
-        if verify and sha256_file(path) != entry.sha256:
-            raise MemoryCorruptError(f"{path} fails its sha256 checksum; the file is damaged")
-    catalog = _read_catalog(folder / _CATALOG_FILE, manifest.count)
-    lines = (folder / _EXPERIENCES_FILE).read_bytes().split(b"\n")
-    if lines and lines[-1] == b"":
-        lines.pop()
-    if len(lines) != manifest.count:
-        raise MemoryCorruptError(
-            f"{folder / _EXPERIENCES_FILE} has {len(lines)} experiences, the manifest says "
-            f"{manifest.count}"
-        )
+
+    def check(name: str, digest: str) -> None:
+        if digest != manifest.files[name].sha256:
+            raise MemoryCorruptError(
+                f"{folder / name} fails its sha256 checksum; the file is damaged"
+            )
+
+    index_path = folder / _INDEX_FILE
+    # The index is most of the bytes: hash it on a second thread (hashlib releases the
+    # GIL) while this one checks and parses the text files, and parse it only once it
+    # has passed, so FAISS never reads a damaged file.
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        index_digest = pool.submit(sha256_file, index_path) if verify else None
+        raw_catalog = (folder / _CATALOG_FILE).read_bytes()
+        raw_lines = (folder / _EXPERIENCES_FILE).read_bytes()
+        if verify:
+            check(_CATALOG_FILE, hashlib.sha256(raw_catalog).hexdigest())
+            check(_EXPERIENCES_FILE, hashlib.sha256(raw_lines).hexdigest())
+        catalog = _parse_catalog(raw_catalog, folder / _CATALOG_FILE, manifest.count)
+        lines = raw_lines.split(b"\n")
+        del raw_lines
+        if lines and lines[-1] == b"":
+            lines.pop()
+        if len(lines) != manifest.count:
+            raise MemoryCorruptError(
+                f"{folder / _EXPERIENCES_FILE} has {len(lines)} experiences, the manifest says "
+                f"{manifest.count}"
+            )
+        if index_digest is not None:
+            check(_INDEX_FILE, index_digest.result())
     try:
-        index = faiss.read_index(str(folder / _INDEX_FILE))
+        index = faiss.read_index(str(index_path))
     except RuntimeError as exc:
-        raise MemoryCorruptError(
-            f"{folder / _INDEX_FILE} is not a readable FAISS index: {exc}"
-        ) from exc
+        raise MemoryCorruptError(f"{index_path} is not a readable FAISS index: {exc}") from exc
     if index.ntotal != manifest.count or index.d != manifest.dim:
         raise MemoryCorruptError(
-            f"{folder / _INDEX_FILE} holds {index.ntotal} vectors of dimension {index.d}; "
+            f"{index_path} holds {index.ntotal} vectors of dimension {index.d}; "
             f"the manifest says {manifest.count} of {manifest.dim}"
         )
     return index, lines, catalog
 
 
-def _read_catalog(path: Path, count: int) -> Catalog:
+def _parse_catalog(raw: bytes, path: Path, count: int) -> Catalog:
     try:
-        catalog = Catalog.model_validate_json(path.read_bytes())
+        catalog = Catalog.model_validate_json(raw)
     except ValidationError as exc:
         raise MemoryCorruptError(f"{path} is not a valid catalog: {exc}") from exc
     columns = (catalog.labels, catalog.ids, catalog.key_digests, catalog.kinds, catalog.actions)

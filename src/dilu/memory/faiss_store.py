@@ -739,17 +739,8 @@ class FaissMemoryStore(MemoryStore):
             )
         index, lines, catalog = read_generation(root, manifest, verify)
         self._records = dict(zip(catalog.labels, lines, strict=True))
-        self._meta = {
-            label: (i, d, k, a)
-            for label, i, d, k, a in zip(
-                catalog.labels,
-                catalog.ids,
-                catalog.key_digests,
-                catalog.kinds,
-                catalog.actions,
-                strict=True,
-            )
-        }
+        columns = zip(catalog.ids, catalog.key_digests, catalog.kinds, catalog.actions, strict=True)
+        self._meta = dict(zip(catalog.labels, columns, strict=True))
         self._by_id = dict(zip(catalog.ids, catalog.labels, strict=True))
         self._by_key = dict(zip(catalog.key_digests, catalog.labels, strict=True))
         self._kinds = Counter(catalog.kinds)
