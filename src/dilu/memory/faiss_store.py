@@ -144,6 +144,28 @@ class StoreStats(BaseModel):
     disk_bytes: int | None = None
 
 
+class _Lookup:
+    """Per label: id, key digest, kind and action; and labels by id and by key digest."""
+
+    def __init__(self) -> None:
+        self.meta: dict[int, tuple[str, str, str, int]] = {}
+        self.by_id: dict[str, int] = {}
+        self.by_key: dict[str, int] = {}
+        self.kinds: Counter[str] = Counter()
+        self.actions: Counter[int] = Counter()
+
+    @classmethod
+    def from_catalog(cls, catalog: Catalog) -> _Lookup:
+        lookup = cls()
+        columns = zip(catalog.ids, catalog.key_digests, catalog.kinds, catalog.actions, strict=True)
+        lookup.meta = dict(zip(catalog.labels, columns, strict=True))
+        lookup.by_id = dict(zip(catalog.ids, catalog.labels, strict=True))
+        lookup.by_key = dict(zip(catalog.key_digests, catalog.labels, strict=True))
+        lookup.kinds = Counter(catalog.kinds)
+        lookup.actions = Counter(catalog.actions)
+        return lookup
+
+
 class FaissMemoryStore(MemoryStore):
     """A memory store on FAISS: exact inner-product search, IVF past a size threshold.
 
@@ -251,11 +273,8 @@ class FaissMemoryStore(MemoryStore):
 
     def _reset(self) -> None:
         self._records: dict[int, bytes] = {}
-        self._meta: dict[int, tuple[str, str, str, int]] = {}  # id, key digest, kind, action
-        self._by_id: dict[str, int] = {}
-        self._by_key: dict[str, int] = {}
-        self._kinds: Counter[str] = Counter()
-        self._actions: Counter[int] = Counter()
+        self._lookup_built: _Lookup | None = _Lookup()
+        self._pending_catalog: Catalog | None = None
         self._next_label = 0
         self._index: Any = self._new_flat()
         self._index_kind: Literal["flat", "ivf"] = "flat"
@@ -267,6 +286,18 @@ class FaissMemoryStore(MemoryStore):
     def _new_flat(self) -> Any:
         faiss = _faiss()
         return faiss.IndexIDMap2(faiss.IndexFlatIP(self.embedder.dim))
+
+    @property
+    def _lookup(self) -> _Lookup:
+        built = self._lookup_built
+        if built is None:
+            with self._lock:
+                if self._lookup_built is None:
+                    assert self._pending_catalog is not None
+                    self._lookup_built = _Lookup.from_catalog(self._pending_catalog)
+                    self._pending_catalog = None
+                built = self._lookup_built
+        return built
 
     @property
     def dim(self) -> int:
@@ -314,7 +345,7 @@ class FaissMemoryStore(MemoryStore):
             yield self._parse(label, raw)
 
     def __contains__(self, experience_id: object) -> bool:
-        return experience_id in self._by_id
+        return experience_id in self._lookup.by_id
 
     def _parse(self, label: int, raw: bytes) -> Experience:
         try:
@@ -327,7 +358,7 @@ class FaissMemoryStore(MemoryStore):
     def get(self, experience_id: str) -> Experience | None:
         """The experience with this id, or ``None``."""
         with self._lock:
-            label = self._by_id.get(experience_id)
+            label = self._lookup.by_id.get(experience_id)
             if label is None:
                 return None
             return self._parse(label, self._records[label])
@@ -335,7 +366,7 @@ class FaissMemoryStore(MemoryStore):
     def ids(self) -> list[str]:
         """The stored ids, in insertion order."""
         with self._lock:
-            return [self._meta[label][0] for label in self._records]
+            return [self._lookup.meta[label][0] for label in self._records]
 
     # -------------------------------------------------------------- changing
 
@@ -368,17 +399,18 @@ class FaissMemoryStore(MemoryStore):
             return []
         matrix = self._vectors_for(items, vectors)
         with self._lock:
+            lookup = self._lookup
             ids: list[str] = []
             replaced: set[int] = set()
             created: set[int] = set()
             pending: dict[int, np.ndarray] = {}
             for item, vector in zip(items, matrix, strict=True):
                 digest = _digest(item.key)
-                label = self._by_id.get(item.id)
-                same_key = self._by_key.get(digest) if self.dedupe else None
+                label = lookup.by_id.get(item.id)
+                same_key = lookup.by_key.get(digest) if self.dedupe else None
                 if label is None and same_key is not None:
                     label = same_key
-                    item = item.model_copy(update={"id": self._meta[label][0]})
+                    item = item.model_copy(update={"id": lookup.meta[label][0]})
                 elif label is not None and same_key is not None and same_key != label:
                     # Another experience has this key: the new one supersedes it.
                     if same_key not in created:
@@ -425,23 +457,27 @@ class FaissMemoryStore(MemoryStore):
 
     def _register(self, label: int, item: Experience, digest: str) -> None:
         self._records[label] = item.model_dump_json().encode("utf-8")
-        self._meta[label] = (item.id, digest, item.kind.value, int(item.action))
-        self._by_id[item.id] = label
-        self._by_key[digest] = label
-        self._kinds[item.kind.value] += 1
-        self._actions[int(item.action)] += 1
+        lookup = self._lookup
+        lookup.meta[label] = (item.id, digest, item.kind.value, int(item.action))
+        lookup.by_id[item.id] = label
+        lookup.by_key[digest] = label
+        lookup.kinds[item.kind.value] += 1
+        lookup.actions[int(item.action)] += 1
 
     def _unregister(self, label: int) -> None:
         # Forget the maps and counts but keep the record's slot, so an update keeps its place.
-        exp_id, digest, kind, action = self._meta.pop(label)
-        if self._by_id.get(exp_id) == label:
-            del self._by_id[exp_id]
-        if self._by_key.get(digest) == label:
-            del self._by_key[digest]
-        self._kinds[kind] -= 1
-        self._actions[action] -= 1
-        self._kinds += Counter()  # drops zero counts
-        self._actions += Counter()
+        lookup = self._lookup
+        exp_id, digest, kind, action = lookup.meta.pop(label)
+        if lookup.by_id.get(exp_id) == label:
+            del lookup.by_id[exp_id]
+        if lookup.by_key.get(digest) == label:
+            del lookup.by_key[digest]
+        lookup.kinds[kind] -= 1
+        lookup.actions[action] -= 1
+        if lookup.kinds[kind] <= 0:
+            del lookup.kinds[kind]
+        if lookup.actions[action] <= 0:
+            del lookup.actions[action]
 
     def _drop(self, label: int) -> None:
         self._unregister(label)
@@ -451,7 +487,7 @@ class FaissMemoryStore(MemoryStore):
         """Remove experiences by id and return how many were removed; unknown ids are skipped."""
         wanted = [ids] if isinstance(ids, str) else list(ids)
         with self._lock:
-            labels = sorted({self._by_id[i] for i in wanted if i in self._by_id})
+            labels = sorted({self._lookup.by_id[i] for i in wanted if i in self._lookup.by_id})
             if not labels:
                 return 0
             self._index.remove_ids(np.asarray(labels, dtype=np.int64))
@@ -508,12 +544,12 @@ class FaissMemoryStore(MemoryStore):
             MemoryStoreError: an id is not stored.
         """
         with self._lock:
-            missing = [i for i in ids if i not in self._by_id]
+            missing = [i for i in ids if i not in self._lookup.by_id]
             if missing:
                 raise MemoryStoreError(f"no stored experience has id {missing[0]!r}")
             if not ids:
                 return np.empty((0, self.dim), dtype=np.float32)
-            labels = np.asarray([self._by_id[i] for i in ids], dtype=np.int64)
+            labels = np.asarray([self._lookup.by_id[i] for i in ids], dtype=np.int64)
             return np.asarray(self._index.reconstruct_batch(labels), dtype=np.float32)
 
     # ----------------------------------------------------------------- index
@@ -662,8 +698,8 @@ class FaissMemoryStore(MemoryStore):
                 path=str(self.path) if self.path is not None else None,
                 generation=self._generation,
                 unsaved_changes=self._dirty,
-                kinds=dict(sorted(self._kinds.items())),
-                actions={Action(a).name: n for a, n in sorted(self._actions.items())},
+                kinds=dict(sorted(self._lookup.kinds.items())),
+                actions={Action(a).name: n for a, n in sorted(self._lookup.actions.items())},
                 disk_bytes=disk,
             )
 
@@ -695,7 +731,7 @@ class FaissMemoryStore(MemoryStore):
 
     def _write(self, root: Path, new_home: bool) -> int:
         records = list(self._records.items())
-        meta = [self._meta[label] for label, _ in records]
+        meta = [self._lookup.meta[label] for label, _ in records]
         catalog = Catalog(
             labels=[label for label, _ in records],
             ids=[m[0] for m in meta],
@@ -739,12 +775,8 @@ class FaissMemoryStore(MemoryStore):
             )
         index, lines, catalog = read_generation(root, manifest, verify)
         self._records = dict(zip(catalog.labels, lines, strict=True))
-        columns = zip(catalog.ids, catalog.key_digests, catalog.kinds, catalog.actions, strict=True)
-        self._meta = dict(zip(catalog.labels, columns, strict=True))
-        self._by_id = dict(zip(catalog.ids, catalog.labels, strict=True))
-        self._by_key = dict(zip(catalog.key_digests, catalog.labels, strict=True))
-        self._kinds = Counter(catalog.kinds)
-        self._actions = Counter(catalog.actions)
+        # Search needs only the records; the lookups by id and key are built on first use.
+        self._lookup_built, self._pending_catalog = None, catalog
         self._next_label = manifest.next_label
         self._index = index
         self._index_kind = manifest.index.kind

@@ -654,7 +654,7 @@ class TeacherDriver(Policy):
                 f"{first}; even slowing down is unsafe"
                 f"{self._because(slower.assessment.reason, said)}."
             )
-        return f"{first}, so I should slow down."
+        return f"{first}, so staying in my lane means slowing down."
 
     def _change_sentence(self, analysis: _Analysis, change: Action, said: set[str]) -> str:
         scene = analysis.scene
