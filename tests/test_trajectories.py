@@ -561,3 +561,18 @@ def test_script_writes_the_dataset(tmp_path: Path) -> None:
     )
     assert "LANE_LEFT 2" in result.stdout
     assert (tmp_path / "01_tracks.csv").exists() and (tmp_path / "01_answers.csv").exists()
+
+
+def test_dilu_memory_import_trajectories_command(tmp_path, capsys):
+    from dilu.cli import main
+    from dilu.memory import FaissMemoryStore
+
+    files = write_synthetic_recording(tmp_path / "data")
+    out = tmp_path / "mem"
+    code = main(["memory", "import-trajectories", str(files.tracks), "--format", "tracks-csv",
+                 "--out", str(out), "--limit", "20"])
+    assert code == 0
+    store = FaissMemoryStore.open(out)
+    assert len(store) == 20
+    exp = next(iter(store))
+    assert exp.provenance.source == "trajectory" and exp.provenance.track is not None

@@ -26,6 +26,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "'dilu learn' or FaissMemoryStore.save).",
     )
     actions = p.add_subparsers(dest="memory_command", metavar="ACTION", required=True)
+    from dilu.trajectories.cli import add_import_trajectories_parser
+
+    add_import_trajectories_parser(actions)
 
     init = actions.add_parser("init", help="create a store from the five shipped seed experiences")
     init.add_argument("dir", type=Path, help="the new store's folder (must be new or empty)")
