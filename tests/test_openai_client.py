@@ -176,7 +176,7 @@ def test_cached_tokens_prompt_time_and_absent_usage(server: FakeOpenAIServer) ->
     [
         ("none", {}),
         ("guided_choice", {"guided_choice": ["0", "1", "4"]}),
-        ("grammar", {"grammar": 'root ::= "0" | "1" | "4"'}),
+        ("grammar", {"grammar": 'root ::= "0" | "1" | "4"\n'}),
     ],
 )
 def test_choices_are_sent_per_choice_mode(
@@ -192,7 +192,7 @@ def test_choices_are_sent_per_choice_mode(
 
 def test_grammar_escapes_quotes_backslashes_and_newlines() -> None:
     grammar = gbnf_choice_grammar(['say "hi"', "a\\b", "x\ny"])
-    assert grammar == r'root ::= "say \"hi\"" | "a\\b" | "x\ny"'
+    assert grammar == r'root ::= "say \"hi\"" | "a\\b" | "x\ny"' + "\n"
 
 
 def test_json_schema_per_schema_mode_and_extra_body(server: FakeOpenAIServer) -> None:

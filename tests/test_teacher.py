@@ -130,6 +130,18 @@ def test_refuses_lane_changes_beside_or_ahead_of_a_closing_car(teacher: TeacherD
     assert not right.safe and right.vehicle_id == 3 and "brakes harder" in right.reason
 
 
+def test_leaves_a_lane_blocked_by_a_stopped_car(teacher: TeacherDriver) -> None:
+    # At the lowest level (5 m/s) the ego cannot stop behind the stopped car, so a
+    # tight but plainly safe gap on the left beats waiting in the lane.
+    stopped = car(1, 1, 245.0, 0.0)
+    scene = make_scene(
+        [stopped, car(2, 0, 212.0, 6.0), car(3, 2, 200.0, 5.0)], speed=LEVELS[0], level=0
+    )
+    decision = teacher.decide(scene)
+    assert decision.action is Action.LANE_LEFT
+    assert "blocked" in decision.raw_text
+
+
 def test_does_not_start_a_second_lane_change_mid_manoeuvre(teacher: TeacherDriver) -> None:
     # The ego is 1 m right of lane 1's centre, heading right: it is moving into lane 2.
     scene = make_scene([car(1, 1, 225.0, 15.0)], heading=0.06, y=5.0)

@@ -26,6 +26,7 @@ from dilu.errors import (
     ModelFileError,
 )
 from dilu.llm.base import LLMClient
+from dilu.llm.grammar import choice_grammar
 from dilu.llm.models import resolve_model_path
 from dilu.types import Completion, GenerationSettings, Message
 
@@ -35,31 +36,6 @@ logger = logging.getLogger(__name__)
 
 PLAIN_TEMPLATE_STOP = "\nUser:"
 """Where the plain template's assistant turn ends (the start of the next user turn)."""
-
-
-def choice_grammar(choices: Sequence[str]) -> str:
-    """A GBNF grammar whose only sentences are the strings in ``choices``.
-
-    Raises:
-        ConfigError: ``choices`` is empty or holds an empty string.
-    """
-    if not choices or any(c == "" for c in choices):
-        raise ConfigError(
-            f"choices must be a non-empty list of non-empty strings, got {list(choices)!r}"
-        )
-    alternatives = " | ".join(_gbnf_literal(c) for c in dict.fromkeys(choices))
-    return f"root ::= {alternatives}\n"
-
-
-def _gbnf_literal(text: str) -> str:
-    escaped = (
-        text.replace("\\", "\\\\")
-        .replace('"', '\\"')
-        .replace("\n", "\\n")
-        .replace("\r", "\\r")
-        .replace("\t", "\\t")
-    )
-    return f'"{escaped}"'
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ from dilu.errors import (
     LLMTimeoutError,
 )
 from dilu.llm.base import LLMClient
+from dilu.llm.grammar import choice_grammar
 from dilu.types import Completion, GenerationSettings, Message
 
 __all__ = ["ChoiceMode", "OpenAICompatibleClient", "SchemaMode", "gbnf_choice_grammar"]
@@ -77,29 +78,8 @@ _CONTEXT_LENGTH = re.compile(
 _ERROR_SNIPPET = 300
 
 
-def gbnf_choice_grammar(choices: Sequence[str]) -> str:
-    """A GBNF grammar whose only sentences are ``choices``, e.g. ``root ::= "0" | "1"``.
-
-    Args:
-        choices: the acceptable whole answers; at least one.
-
-    Raises:
-        ConfigError: ``choices`` is empty.
-    """
-    if not choices:
-        raise ConfigError("choices is empty: give at least one acceptable answer")
-    return "root ::= " + " | ".join(_gbnf_literal(c) for c in choices)
-
-
-def _gbnf_literal(text: str) -> str:
-    escaped = (
-        text.replace("\\", "\\\\")
-        .replace('"', '\\"')
-        .replace("\n", "\\n")
-        .replace("\r", "\\r")
-        .replace("\t", "\\t")
-    )
-    return f'"{escaped}"'
+gbnf_choice_grammar = choice_grammar
+"""The GBNF grammar sent with ``choice_mode="grammar"``; see `dilu.llm.grammar.choice_grammar`."""
 
 
 @dataclass(frozen=True)

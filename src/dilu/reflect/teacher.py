@@ -109,6 +109,7 @@ class _Analysis:
     options: dict[Action, _Option]
     keep: Action
     choice: Action
+    blocked: bool
 
 
 class TeacherDriver(Policy):
@@ -133,7 +134,10 @@ class TeacherDriver(Policy):
        the new lane allows beats the current lane's by ``lane_gain_mps`` after a
        politeness charge of ``politeness`` × the braking imposed on the new
        follower.
-    3. Safety first: when the lane-keeping choice is plainly unsafe (`assess`), a
+    3. Leaving a blocked lane: when a vehicle ahead is slower than the ego's
+       lowest speed level, the ego cannot stop behind it, so any plainly safe lane
+       change into a lane that allows more is taken, tight gap or not.
+    4. Safety first: when the lane-keeping choice is plainly unsafe (`assess`), a
        plainly safe lane change or any other plainly safe action replaces it; when
        nothing is safe, the action with the largest forecast gap.
 
@@ -484,8 +488,10 @@ class TeacherDriver(Policy):
         It is the speed at which, ``prospect_horizon_s`` from now, the ego would
         trail the slowest-progressing vehicle ahead in that lane by exactly the
         wanted gap (``comfort_gap_m`` + ``time_headway_s`` × speed), capped at the
-        cruise speed. Vehicles moving into the lane count.
+        cruise speed. Vehicles moving into the lane count; a blocked lane allows 0.
         """
+        if self._blocked(scene, action):
+            return 0.0
         horizon = self.prospect_horizon_s
         lane, _ = ego_occupancy(scene, action, horizon, self.lane_change_s)
         times = self._times(horizon)
@@ -534,9 +540,10 @@ class TeacherDriver(Policy):
             else:
                 options[action] = _Option(action, assessment, comfortable, keep_prospect)
         keep = self._keep_choice(options)
-        choice = self._choose(scene, options, keep, settling)
+        blocked = self._blocked(scene, Action.IDLE)
+        choice = self._choose(scene, options, keep, settling, blocked)
         leader = self._leader(scene, settling)
-        return _Analysis(scene, settling, leader, options, keep, choice)
+        return _Analysis(scene, settling, leader, options, keep, choice, blocked)
 
     @staticmethod
     def _keep_choice(options: dict[Action, _Option]) -> Action:
@@ -549,7 +556,12 @@ class TeacherDriver(Policy):
         return Action.IDLE if Action.IDLE in options else next(iter(options))
 
     def _choose(
-        self, scene: Scene, options: dict[Action, _Option], keep: Action, settling: int
+        self,
+        scene: Scene,
+        options: dict[Action, _Option],
+        keep: Action,
+        settling: int,
+        blocked: bool,
     ) -> Action:
         settled = settling == scene.ego.lane and abs(scene.ego.heading) < 0.02
         changes = [
@@ -559,6 +571,12 @@ class TeacherDriver(Policy):
             and options[a].assessment.safe
             and options[a].assessment.lane != settling
         ]
+        if settled and blocked:
+            # Staying means stopping, which the lowest speed level cannot do: any
+            # plainly safe change into a lane that allows more beats waiting.
+            escapes = [o for o in changes if o.gain_mps > 0]
+            if escapes:
+                return max(escapes, key=lambda o: (o.cautious_safe, o.gain_mps, o.min_gap)).action
         if settled and keep is not Action.FASTER:
             worth = [o for o in changes if o.cautious_safe and o.gain_mps >= self.lane_gain_mps]
             if worth:
@@ -572,6 +590,23 @@ class TeacherDriver(Policy):
             order = {Action.SLOWER: 0, Action.IDLE: 1, Action.FASTER: 2}
             return min(safe, key=lambda o: order.get(o.action, 3)).action
         return max(options.values(), key=lambda o: o.min_gap).action
+
+    def _blocked(self, scene: Scene, action: Action) -> bool:
+        """A vehicle ahead in the lane ``action`` leads to is slower than the ego can go.
+
+        The ego cannot stop behind it (the lowest speed level is above zero), so a
+        blocked lane allows no speed at all in the long run.
+        """
+        if not scene.speed_levels:
+            return False
+        lowest = scene.speed_levels[0]
+        lane, _ = ego_occupancy(scene, action, self.prospect_horizon_s, self.lane_change_s)
+        return any(
+            e.ahead and e.vehicle.speed < lowest
+            for e in self._encounters(
+                scene, action, self.prospect_horizon_s, brake=False, lanes={lane}
+            )
+        )
 
     def _leader(self, scene: Scene, lane: int) -> Encounter | None:
         ahead = [
@@ -615,6 +650,11 @@ class TeacherDriver(Policy):
         ego = analysis.scene.ego
         if leader is None:
             return f"My lane is clear for {self.perception_distance:.0f} m ahead."
+        blocked = (
+            " My lane is blocked: a vehicle ahead is slower than my lowest speed."
+            if analysis.blocked
+            else ""
+        )
         v = leader.vehicle
         where = (
             "in my lane" if v.lane == analysis.lane else f"moving into my lane from lane {v.lane}"
@@ -629,7 +669,7 @@ class TeacherDriver(Policy):
             text += f", closing at {closing:.1f} m/s (time to collision {ttc:.1f} s)."
         else:
             text += ", not closing."
-        return text
+        return text + blocked
 
     def _keep_sentence(self, analysis: _Analysis, said: set[str]) -> str:
         opts = analysis.options
@@ -670,10 +710,12 @@ class TeacherDriver(Policy):
             return f"Changing {side} is unsafe{self._because(a.reason, said)}."
         if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
             return f"Changing {side} must wait until my current lane change ends."
-        if not opt.cautious_safe and opt.caution is not None:
-            return f"Changing {side} is risky{self._because(opt.caution.reason, said)}."
         prospect = opt.prospect_mps
         here = analysis.options[analysis.keep].prospect_mps
+        if analysis.blocked and opt.gain_mps > 0:
+            return f"Changing {side} is possible, and lane {target} allows {prospect:.1f} m/s."
+        if not opt.cautious_safe and opt.caution is not None:
+            return f"Changing {side} is risky{self._because(opt.caution.reason, said)}."
         if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:
             return (
                 f"Changing {side} is safe and lane {target} allows {prospect:.1f} m/s "
