@@ -94,6 +94,23 @@ def test_scripted_models_need_explicit_permission() -> None:
         ({"name": "x", "baselines": []}, "nothing to evaluate"),
         ({"name": "x", "colour": "red"}, "colour"),
         ({"name": "x", "runner": {"kind": "gpu"}}, "runner.kind"),
+        (
+            {"name": "x", "agents": [{"name": "a", "kind": "dilu", "fast_path": True}]},
+            "fast path acts on recalled experiences",
+        ),
+        (
+            {"name": "x", "agents": [{"name": "a", "kind": "teacher", "safety": True}]},
+            "takes no safety",
+        ),
+        (
+            {
+                "name": "x",
+                "agents": [
+                    {"name": "a", "kind": "dilu", "memory": "seed", "fast_path": {"min_score": 2}}
+                ],
+            },
+            "min_score",
+        ),
     ],
 )
 def test_invalid_configs_say_what_is_wrong(data: dict[str, object], message: str) -> None:
@@ -172,3 +189,48 @@ def test_memory_kinds_parse() -> None:
         }
     )
     assert config.agents[0].memory_kinds == (ExperienceKind.SEED, ExperienceKind.CORRECTION)
+
+
+def test_fast_path_and_safety_reach_the_agent() -> None:
+    plain = AgentSpec(name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]))
+    agent = plain.build()
+    assert isinstance(agent, DriverAgent)
+    assert agent.fast_path is None and agent.safety is None
+
+    spec = plain.model_copy(update={"fast_path": True, "safety": True})
+    agent = spec.build()
+    assert isinstance(agent, DriverAgent)
+    assert agent.fast_path is not None and agent.fast_path.min_score == 0.97
+    assert agent.safety is not None
+    assert spec.info().fingerprint != plain.info().fingerprint
+
+    tuned = parse_config(
+        {
+            "name": "x",
+            "allow_scripted": True,
+            "agents": [
+                {
+                    "name": "a",
+                    "kind": "dilu",
+                    "memory": "seed",
+                    "llm": SCRIPTED,
+                    "fast_path": {"min_score": 0.99, "min_agree": 3},
+                }
+            ],
+        }
+    ).agents[0]
+    fast = tuned.build()
+    assert isinstance(fast, DriverAgent) and fast.fast_path is not None
+    assert (fast.fast_path.min_score, fast.fast_path.min_agree) == (0.99, 3)
+    assert pickle.loads(pickle.dumps(tuned)) == tuned
+
+
+def test_options_left_off_keep_old_fingerprints() -> None:
+    # Output folders written before fast_path/safety existed must still resume.
+    spec = AgentSpec(name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]))
+    data = spec.model_dump(mode="json")
+    assert "fast_path" in data
+    from dilu.eval.report import fingerprint
+
+    del data["fast_path"], data["safety"]
+    assert spec.info().fingerprint == fingerprint(data)

@@ -632,6 +632,9 @@ def test_cli_grows_a_new_store_from_the_seeds_and_resumes(
     assert summary["episodes"] == 2 and summary["memory_size"] == len(memory)
     config = json.loads((tmp_path / "out" / "config.json").read_text())
     assert config["reflector"] == "teacher" and config["mode"] == "live"
+    assert config["memory_size_at_start"] == 5, "a restart must keep the first configuration"
+    (restart,) = (tmp_path / "out" / "restarts.jsonl").read_text().splitlines()
+    assert json.loads(restart)["memory_size_at_start"] == len(memory)
     if (tmp_path / "out" / "learning.png").exists():
         assert (tmp_path / "out" / "learning.png").read_bytes()[:4] == b"\x89PNG"
 

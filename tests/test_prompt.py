@@ -10,7 +10,7 @@ def _exp(i):
 
 
 def test_layout_and_order():
-    b = PromptBuilder(intention="Get there fast but safely.")
+    b = PromptBuilder(intention="Get there fast but safely.", shot_order="similarity")
     text = ScenarioText(description="now", actions="4 SLOWER: slow", key="k")
     msgs = b.build(text, [_exp(1), _exp(2)])  # most similar first
     assert [m.role for m in msgs] == ["system", "user", "assistant", "user", "assistant", "user"]
@@ -26,3 +26,31 @@ def test_same_inputs_same_prompt_and_fixed_prefix():
     t2 = ScenarioText(description="b", actions="1 IDLE", key="b")
     assert b.build(t1, [_exp(1)]) == b.build(t1, [_exp(1)])
     assert b.build(t1)[0] == b.build(t2)[0]
+
+
+def test_stable_order_keeps_the_prefix_when_the_same_shots_come_back():
+    from datetime import datetime, timedelta, timezone
+
+    import pytest
+
+    from dilu.errors import ConfigError
+
+    start = datetime(2026, 1, 1, tzinfo=timezone.utc)
+    shots = [
+        _exp(i).model_copy(
+            update={"provenance": Provenance(source="seed", created_at=start + timedelta(i))}
+        )
+        for i in range(3)
+    ]
+    b = PromptBuilder(shot_order="stable")
+    t1 = ScenarioText(description="a", actions="1 IDLE", key="a")
+    t2 = ScenarioText(description="b", actions="1 IDLE", key="b")
+    first = b.build(t1, [shots[2], shots[0], shots[1]])
+    second = b.build(t2, [shots[1], shots[2], shots[0]])  # same shots, another similarity order
+    assert first[:-1] == second[:-1] and first[-1] != second[-1]
+    assert [m.content for m in first[2:-1:2]] == ["reason 0", "reason 1", "reason 2"]
+    assert PromptBuilder().shot_order == "stable"
+    by_similarity = PromptBuilder(shot_order="similarity").build(t1, [shots[2], shots[0], shots[1]])
+    assert by_similarity[-2].content == "reason 2"  # the most similar right before the question
+    with pytest.raises(ConfigError, match="shot_order"):
+        PromptBuilder(shot_order="random")  # type: ignore[arg-type]

@@ -92,7 +92,15 @@ def teacher() -> TeacherDriver:
 
 
 def test_accelerates_on_an_empty_road(teacher: TeacherDriver) -> None:
-    assert teacher.decide(make_scene()).action is Action.FASTER
+    assert teacher.decide(make_scene(speed=LEVELS[4], level=4)).action is Action.FASTER
+
+
+def test_does_not_outrun_its_view(teacher: TeacherDriver) -> None:
+    # From 28.6 m/s, slowing to 5 m/s takes about 150 m: more than the 100 m it sees.
+    decision = teacher.decide(make_scene())
+    assert decision.action is Action.IDLE
+    assert "100 m view" in decision.raw_text
+    assert TeacherDriver(sight_check=False).decide(make_scene()).action is Action.FASTER
 
 
 def test_slows_for_a_close_slow_leader(teacher: TeacherDriver) -> None:

@@ -588,27 +588,44 @@ def plot_learning(episodes: Sequence[LearningEpisode], path: str | Path) -> Path
     except ImportError as exc:
         raise MissingDependencyError("matplotlib", "plots", "Plotting a learning run") from exc
 
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import MaxNLocator
+
     xs = list(range(1, len(episodes) + 1))
-    colours = {
+    outcome_colours = {
         EpisodeOutcome.COMPLETED: "#2e7d32",
         EpisodeOutcome.STOPPED: "#9e9e9e",
         EpisodeOutcome.COLLISION: "#c62828",
         EpisodeOutcome.ERROR: "#000000",
     }
+    kind_colours = {
+        ExperienceKind.SEED: "#9e9e9e",
+        ExperienceKind.SUCCESS: "#1f77b4",
+        ExperienceKind.CORRECTION: "#ff7f0e",
+    }
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(8, 6), sharex=True)
-    top.bar(xs, [e.success_steps for e in episodes], color=[colours[e.outcome] for e in episodes])
+    colours = [outcome_colours[e.outcome] for e in episodes]
+    steps = [e.success_steps for e in episodes]
+    top.bar(xs, steps, color=colours)
+    # A dot on every bar, so an episode that crashed at once (0 steps) still shows.
+    top.scatter(xs, steps, color=colours, s=12, zorder=3)
     top.set_ylabel("success steps")
     top.set_title(f"Learning on {episodes[0].setting} ({episodes[0].mode} mode)")
-    for outcome, colour in colours.items():
-        if any(e.outcome is outcome for e in episodes):
-            top.bar([], [], color=colour, label=outcome.value)
-    top.legend(loc="upper left", fontsize="small")
-    kinds = [k.value for k in ExperienceKind]
-    stacks = [[e.memory_by_kind.get(k, 0) for e in episodes] for k in kinds]
-    bottom.stackplot(xs, stacks, labels=kinds, alpha=0.8)
-    bottom.set_ylabel("memories")
+    seen = [o for o in outcome_colours if any(e.outcome is o for e in episodes)]
+    top.legend(
+        handles=[Patch(color=outcome_colours[o], label=o.value) for o in seen],
+        loc="upper left",
+        fontsize="small",
+    )
+    base = [0] * len(episodes)
+    for kind, colour in kind_colours.items():
+        counts = [e.memory_by_kind.get(kind.value, 0) for e in episodes]
+        bottom.bar(xs, counts, bottom=base, color=colour, label=kind.value)
+        base = [b + c for b, c in zip(base, counts, strict=True)]
+    bottom.set_ylabel("memories after the episode")
     bottom.set_xlabel("learning episode")
     bottom.legend(loc="upper left", fontsize="small")
+    bottom.xaxis.set_major_locator(MaxNLocator(integer=True))
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)

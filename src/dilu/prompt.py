@@ -7,12 +7,17 @@ cache a prompt prefix (llama.cpp, vLLM) process it once.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Literal
 
 from dilu.config import DEFAULT_INTENTION
 from dilu.decode import DECISION_PREFIX
+from dilu.errors import ConfigError
 from dilu.types import Experience, Message, ScenarioText
 
-__all__ = ["DEFAULT_SYSTEM_PROMPT", "PromptBuilder"]
+__all__ = ["DEFAULT_SYSTEM_PROMPT", "PromptBuilder", "ShotOrder"]
+
+ShotOrder = Literal["similarity", "stable"]
+"""How recalled experiences are laid out in the prompt (see `PromptBuilder`)."""
 
 DEFAULT_SYSTEM_PROMPT = f"""\
 You are the driver of the ego car on a multi-lane highway. Once per second you pick one \
@@ -31,20 +36,36 @@ class PromptBuilder:
     """Makes the messages for one decision.
 
     Order: the system text; then one (question, answer) pair per recalled
-    experience, the least similar first so that the most similar sits right
-    before the current question; then the current question. The same inputs
-    always give the same messages.
+    experience; then the current question. The same inputs always give the same
+    messages. ``shot_order`` lays out the recalled experiences:
+
+    - ``"stable"`` (default): oldest first (by creation time, then id), whatever
+      their similarity. Consecutive decisions often recall some of the same
+      experiences in a different similarity order; a stable order keeps more of
+      the prompt identical to the previous one, which a prefix-caching backend
+      (llama.cpp, vLLM) does not process again (docs/embedded-llm.md measures it).
+    - ``"similarity"``: the least similar first, so that the most similar sits
+      right before the current question.
 
     Args:
         system_prompt: the fixed instructions.
         intention: the driving intention stated in every question.
+        shot_order: ``"similarity"`` or ``"stable"``.
     """
 
     def __init__(
-        self, system_prompt: str = DEFAULT_SYSTEM_PROMPT, intention: str = DEFAULT_INTENTION
+        self,
+        system_prompt: str = DEFAULT_SYSTEM_PROMPT,
+        intention: str = DEFAULT_INTENTION,
+        shot_order: ShotOrder = "stable",
     ) -> None:
+        if shot_order not in ("similarity", "stable"):
+            raise ConfigError(
+                f"shot_order must be 'similarity' or 'stable', got {shot_order!r}"
+            )
         self.system_prompt = system_prompt
         self.intention = intention
+        self.shot_order: ShotOrder = shot_order
 
     def question(self, scenario: str, actions: str) -> str:
         """The user message for one scenario."""
@@ -56,7 +77,11 @@ class PromptBuilder:
     def build(self, scenario: ScenarioText, recalled: Sequence[Experience] = ()) -> list[Message]:
         """Return the messages for ``scenario`` with ``recalled`` given most similar first."""
         messages = [Message(role="system", content=self.system_prompt)]
-        for exp in reversed(recalled):
+        if self.shot_order == "stable":
+            shots = sorted(recalled, key=lambda e: (e.provenance.created_at, e.id))
+        else:
+            shots = list(reversed(recalled))
+        for exp in shots:
             messages.append(
                 Message(role="user", content=self.question(exp.scenario, exp.actions or ""))
             )

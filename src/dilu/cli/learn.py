@@ -110,8 +110,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--out",
         required=True,
-        help="output folder: learning log (learning.jsonl), config, summary and plot; "
-        "rerun with the same folder to resume",
+        help="output folder: learning log (learning.jsonl), episode records, config, summary "
+        "and plot; rerun with the same folder to resume",
     )
     p.add_argument("--quiet", action="store_true", help="print only each episode's result")
     add_llm_arguments(p)
@@ -255,7 +255,12 @@ def run(args: argparse.Namespace) -> int:
         "llm": {**llm_description(args), "threads": args.llm_threads},
     }
     out.mkdir(parents=True, exist_ok=True)
-    write_json(out / "config.json", config)
+    if (out / "config.json").exists():
+        # A resumed run keeps the first start's configuration and logs each restart's.
+        with open(out / "restarts.jsonl", "a", encoding="utf-8") as f:
+            f.write(json.dumps(config) + "\n")
+    else:
+        write_json(out / "config.json", config)
 
     limit = args.max_steps or setting.decisions
 

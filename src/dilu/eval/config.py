@@ -22,6 +22,7 @@ from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS, SETTINGS, HighwaySett
 from dilu.errors import ConfigError
 from dilu.eval.memory import SEED_MEMORY, memory_subset
 from dilu.eval.report import AgentInfo, Detail, fingerprint
+from dilu.fast_path import FastPath
 from dilu.types import ExperienceKind
 
 if TYPE_CHECKING:
@@ -220,6 +221,11 @@ class AgentSpec(_Spec):
         shots: experiences recalled into each prompt.
         intention: the driving intention stated in every question.
         risk_facts: add gaps, closing speeds and time to collision to the description.
+        fast_path: act on close, agreeing recalled experiences without the LLM
+            (`dilu.FastPath`); ``true`` uses its defaults, a table sets ``min_score``
+            and ``min_agree``. Needs a memory.
+        safety: veto plainly unsafe actions with the teacher's physics check
+            (`dilu.SafetyGuard`) before they run.
         model_path: the RL agent's saved model (``.zip``).
     """
 
@@ -232,6 +238,8 @@ class AgentSpec(_Spec):
     shots: int = Field(3, ge=0)
     intention: str = DEFAULT_INTENTION
     risk_facts: bool = False
+    fast_path: bool | FastPath = False
+    safety: bool = False
     model_path: str | None = None
 
     @model_validator(mode="after")
@@ -244,12 +252,18 @@ class AgentSpec(_Spec):
                     f"agent {self.name!r}: memory_size {self.memory_size} needs a memory "
                     "(a store directory or 'seed')"
                 )
+            if self.fast_path is not False and self.zero_shot:
+                raise ValueError(
+                    f"agent {self.name!r}: the fast path acts on recalled experiences, so it "
+                    "needs a memory, memory_size > 0 and shots > 0"
+                )
             return self
         extra = [
             f
             for f in ("llm", "memory", "memory_size", "memory_kinds")
             if getattr(self, f) is not None
         ]
+        extra += [f for f in ("fast_path", "safety") if getattr(self, f) is not False]
         if extra:
             raise ValueError(
                 f"agent {self.name!r} of kind {self.kind!r} takes no {', '.join(extra)}; "
@@ -290,8 +304,17 @@ class AgentSpec(_Spec):
             model=model,
             memory_size=memory_size,
             shots=shots,
-            fingerprint=fingerprint(self.model_dump(mode="json")),
+            fingerprint=fingerprint(self._identity()),
         )
+
+    def _identity(self) -> dict[str, Any]:
+        # Options left off are left out, so specs written before they existed keep
+        # their fingerprints (and a rerun into an old output directory still resumes).
+        data = self.model_dump(mode="json")
+        for option in ("fast_path", "safety"):
+            if data[option] is False:
+                del data[option]
+        return data
 
     def check(self) -> None:
         """Fail now, with a clear message, on what would make every `build` fail.
@@ -349,6 +372,8 @@ class AgentSpec(_Spec):
             descriptor=HighwayDescriptor(risk_facts=self.risk_facts),
             few_shot=0 if memory is None else self.shots,
             intention=self.intention,
+            fast_path=self.fast_path,
+            safety=self.safety,
             name=self.name,
         )
 

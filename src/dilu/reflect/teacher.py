@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
@@ -110,6 +110,7 @@ class _Analysis:
     keep: Action
     choice: Action
     blocked: bool
+    sight_limited: bool
 
 
 class TeacherDriver(Policy):
@@ -126,7 +127,9 @@ class TeacherDriver(Policy):
     1. Keeping the lane: accelerate if the forecast keeps a comfortable gap to
        whoever will be ahead (``comfort_gap_m`` + ``time_headway_s`` × speed + the
        distance needed to shed the closing speed at ``comfort_brake_mps2``) over
-       ``comfort_horizon_s``; else keep speed if that does; else slow down.
+       ``comfort_horizon_s`` and, with ``sight_check``, the ego can still slow to
+       its lowest speed within its view; else keep speed if the gap stays
+       comfortable; else slow down.
     2. Changing lanes (in the spirit of MOBIL): only when not accelerating and not
        already changing lanes, when the forecast keeps ``lane_change_gap_m`` from
        every vehicle in both lanes (vehicles two lanes over included, and the new
@@ -177,6 +180,9 @@ class TeacherDriver(Policy):
             IDM's desired gap to brake as the IDM says (see
             `dilu.reflect.forecast.anticipate_braking`), even before the scene
             shows it.
+        sight_check: accelerate only to a speed from which the ego can slow to its
+            lowest level within ``perception_distance`` (less ``comfort_gap_m``):
+            stopped traffic may wait just out of view.
         perception_distance: how far ahead and behind (m) vehicles are considered.
         time_step_s: time step of the forecasts (s).
 
@@ -208,6 +214,7 @@ class TeacherDriver(Policy):
         lane_change_gap_m: float = 8.0,
         far_lane_merge_s: float | None = 0.5,
         anticipate: bool = True,
+        sight_check: bool = True,
         perception_distance: float = 100.0,
         time_step_s: float = 0.1,
     ) -> None:
@@ -274,6 +281,7 @@ class TeacherDriver(Policy):
         self.lane_change_gap_m = lane_change_gap_m
         self.far_lane_merge_s = far_lane_merge_s
         self.anticipate = anticipate
+        self.sight_check = sight_check
         self.perception_distance = perception_distance
         self.time_step_s = time_step_s
 
@@ -478,6 +486,26 @@ class TeacherDriver(Policy):
                 return False
         return True
 
+    def _outruns_sight(self, scene: Scene, action: Action) -> bool:
+        """Slowing to the lowest level after ``action`` would take longer than the view ahead.
+
+        Unseen stopped traffic may wait just beyond ``perception_distance``; the ego
+        brakes one level a second from the next decision and must come down to its
+        lowest speed, ``comfort_gap_m`` short of that distance.
+        """
+        if not scene.speed_levels:
+            return False
+        lowest = scene.speed_levels[0] + 0.5
+        times = self._times(30.0)
+        v0 = scene.ego.speed * math.cos(scene.ego.heading)
+        speeds = ego_speeds(
+            v0, target_speed(scene, action), scene.speed_levels, times, brake_after=1.0
+        )
+        travelled = positions(0.0, speeds, times)
+        slow = np.nonzero(speeds <= lowest)[0]
+        distance = float(travelled[slow[0]] if len(slow) else travelled[-1])
+        return distance > self.perception_distance - self.comfort_gap_m
+
     def _cruise(self, scene: Scene) -> float:
         top = scene.speed_levels[-1] if scene.speed_levels else scene.ego.speed
         return top if self.cruise_speed_mps is None else min(self.cruise_speed_mps, top)
@@ -539,11 +567,21 @@ class TeacherDriver(Policy):
                 options[action] = _Option(action, assessment, comfortable, prospect, gain, caution)
             else:
                 options[action] = _Option(action, assessment, comfortable, keep_prospect)
+        sight_limited = False
+        faster = options.get(Action.FASTER)
+        if (
+            self.sight_check
+            and faster is not None
+            and faster.comfortable
+            and self._outruns_sight(scene, Action.FASTER)
+        ):
+            options[Action.FASTER] = replace(faster, comfortable=False)
+            sight_limited = True
         keep = self._keep_choice(options)
         blocked = self._blocked(scene, Action.IDLE)
         choice = self._choose(scene, options, keep, settling, blocked)
         leader = self._leader(scene, settling)
-        return _Analysis(scene, settling, leader, options, keep, choice, blocked)
+        return _Analysis(scene, settling, leader, options, keep, choice, blocked, sight_limited)
 
     @staticmethod
     def _keep_choice(options: dict[Action, _Option]) -> Action:
@@ -682,6 +720,11 @@ class TeacherDriver(Policy):
         if idle is not None and idle.comfortable and idle.assessment.safe:
             if faster is None:
                 return "I am at my top speed, and keeping it is safe."
+            if analysis.sight_limited:
+                return (
+                    "Accelerating would leave me unable to slow down within my "
+                    f"{self.perception_distance:.0f} m view; keeping my speed is safe."
+                )
             return f"Accelerating would cut my headway below {headway}; keeping my speed is safe."
         if idle is not None and not idle.assessment.safe:
             first = "Keeping my speed is unsafe" + self._because(idle.assessment.reason, said)
