@@ -65,7 +65,12 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         default="OPENAI_API_KEY",
         help="environment variable holding the API key (openai); the key is never written",
     )
-    g.add_argument("--model-path", default=None, help="GGUF file for the embedded model")
+    g.add_argument(
+        "--model-path",
+        default=None,
+        help="the embedded model: a GGUF file or a packaged model name "
+        "(gemma3-270m, the default; smollm2-135m)",
+    )
     g.add_argument("--temperature", type=float, default=0.0)
     g.add_argument("--max-tokens", type=int, default=None, help="most tokens per answer")
     g.add_argument("--timeout", type=float, default=60.0, help="seconds per request (openai)")
