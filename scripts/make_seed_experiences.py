@@ -50,12 +50,10 @@ RECIPES = (
         "behind none | left ahead 34 m speed 11.8 acc -1.3 | left behind 6 m speed 13.9 acc 0.4 "
         "moving right | right ahead 13 m speed 11.5 acc -1.9 | right behind none",
         reasoning="""\
-Let me check each direction. In my lane, vehicle 8 is 74 m ahead at 20.8 m/s; I drive 25.2 m/s, \
-so I close in at about 4.4 m/s and the gap of roughly 69 m lasts about 15 s. No need to brake \
-yet, and no reason to speed up. To my left, vehicle 5 is 34 m ahead at only 11.8 m/s and \
-braking, and vehicle 1 is right beside me: changing left is dangerous. To my right, vehicle 3 \
-is 13 m ahead at 11.5 m/s; moving there would put me on its bumper. The safe choice is to stay \
-in my lane at my current speed and keep watching the gap ahead.
+Vehicle 8 is 74 m ahead in my lane at 20.8 m/s; at my 25.2 m/s the gap lasts about 15 s, so I \
+need not brake or speed up. Left: vehicle 5 is 34 m ahead at 11.8 m/s and braking, and \
+vehicle 1 is 6 m behind me: unsafe. Right: vehicle 3 is 13 m ahead at 11.5 m/s: unsafe. I \
+keep my lane and speed.
 Final decision: 1""",
     ),
     Recipe(
@@ -67,11 +65,9 @@ Final decision: 1""",
         "ahead 11 m speed 21.9 acc 0.0 | left behind none | right ahead 42 m speed 22.5 acc 0.0 "
         "| right behind none",
         reasoning="""\
-My lane is empty for 100 m ahead and nobody is behind me, so nothing limits my speed here. I \
-drive 25.0 m/s at target level 7 of 9, below the fastest level. To my left, vehicle 1 is 11 m \
-ahead at 21.9 m/s; it is in another lane, so it does not block me, and I should not move over \
-towards it. To my right, vehicle 4 is 42 m ahead at 22.5 m/s, also out of my way. Speeding up \
-in my own empty lane is safe and makes progress; a lane change would gain nothing.
+My lane is empty for 100 m ahead and nobody is behind me. At 25.0 m/s, level 7 of 9, I can go \
+faster. Vehicle 1, 11 m ahead on my left at 21.9 m/s, and vehicle 4, 42 m ahead on my right \
+at 22.5 m/s, are in their own lanes, not in my way. Speeding up in my empty lane is safe.
 Final decision: 3""",
     ),
     Recipe(
@@ -83,12 +79,10 @@ Final decision: 3""",
         "behind none | left ahead 33 m speed 18.4 acc -0.8 | left behind 15 m speed 18.2 acc "
         "-0.3 | right ahead 29 m speed 7.7 acc 0.6 | right behind none",
         reasoning="""\
-Vehicle 4 is only 12 m ahead in my lane, about 7 m bumper to bumper, at 17.6 m/s while I drive \
-22.5 m/s. I close in at about 5 m/s, so the gap is gone in under 1.5 s: I must slow down now. \
-Would a lane change help? The left lane is no faster: vehicle 5 ahead there drives 18.4 m/s, \
-so I would have to brake anyway, and the manoeuvre takes time I do not have. To my right, \
-vehicle 8 is 29 m ahead at only 7.7 m/s, which is worse. Keeping my speed or accelerating \
-would hit vehicle 4. Decelerating is the safe choice.
+Vehicle 4 is 12 m ahead in my lane at 17.6 m/s; I drive 22.5 m/s and close in at 5 m/s, so \
+the gap is gone in under 1.5 s: keeping my speed or accelerating would hit it. Left, vehicle \
+5 ahead drives 18.4 m/s, no faster; right, vehicle 8 ahead drives 7.7 m/s, worse. I slow \
+down.
 Final decision: 4""",
     ),
     Recipe(
@@ -100,12 +94,9 @@ Final decision: 4""",
         "behind none | left ahead no lane | left behind no lane | right ahead 74 m speed 22.2 "
         "acc 0.0 | right behind none",
         reasoning="""\
-I am in the leftmost lane, so I cannot move left. Vehicle 1 is 10 m ahead of me, only about \
-5 m bumper to bumper, at 22.9 m/s while I drive 25.0 m/s; I close in at 2 m/s and would reach \
-it in under 3 s, so keeping my speed or accelerating is unsafe. The lane to my right is clear: \
-vehicle 7 is 74 m ahead there at 22.2 m/s, and nobody is behind me in that lane, so moving \
-over cuts no one off. Changing to the right lane removes the car from my path without \
-braking, and there is plenty of room.
+I am in the leftmost lane. Vehicle 1 is 10 m ahead at 22.9 m/s; at my 25.0 m/s I reach it in \
+under 3 s, so keeping my speed or accelerating is unsafe. The right lane is clear: vehicle 7 \
+is 74 m ahead there and nobody is behind me. Moving right clears my path without braking.
 Final decision: 2""",
     ),
     Recipe(
@@ -117,12 +108,9 @@ Final decision: 2""",
         "behind none | left ahead 23 m speed 17.0 acc 0.3 | left behind none | right ahead 29 m "
         "speed 14.6 acc -0.4 | right behind none",
         reasoning="""\
-In my lane, vehicle 4 is 43 m ahead at 10.8 m/s; I drive 11.8 m/s, so I slowly close in and am \
-stuck at a crawl behind it. The lane to my left flows faster: vehicle 1 is 23 m ahead there at \
-17.0 m/s, pulling away from me, and no vehicle is behind me in that lane, so I can move over \
-without cutting anyone off. The right lane is clear behind too, but its car, vehicle 2, 29 m \
-ahead, drives only 14.6 m/s. The left lane is safe and lets me regain speed, so I change to \
-the left.
+Vehicle 4 is 43 m ahead in my lane at 10.8 m/s, so I crawl at 11.8 m/s. Left: vehicle 1 is 23 \
+m ahead at 17.0 m/s, pulling away, and nobody is behind me there, so moving over is safe. \
+Right: vehicle 2 drives only 14.6 m/s. I change to the faster left lane.
 Final decision: 0""",
     ),
 )

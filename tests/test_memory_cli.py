@@ -113,8 +113,10 @@ def test_seed_experiences_are_varied_and_compact():
     assert Action.IDLE in actions and Action.SLOWER in actions
     assert actions & {Action.LANE_LEFT, Action.LANE_RIGHT}
     for e in seeds:
+        # short enough that a model copying it reaches its decision line within the
+        # embedded client's 160-token answer budget (about 125 tokens at 70 words)
         words = len(e.reasoning.split())
-        assert 50 <= words <= 130, (e.id, words)
+        assert 50 <= words <= 80, (e.id, words)
         assert e.reasoning.strip().splitlines()[-1] == f"Final decision: {e.action.value}"
         assert e.action in e.scene.available_actions
         assert e.provenance.setting == "lane-4-density-2"
