@@ -53,6 +53,7 @@ nav:
   - Guides:
       - Memory: memory.md
       - Learning: learning.md
+      - Fast path and safety guard: fast-safe.md
       - The embedded LLM: embedded-llm.md
       - Memory from trajectories: trajectories.md
       - The teacher: teacher.md
