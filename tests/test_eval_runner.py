@@ -139,6 +139,40 @@ def test_resume_skips_recorded_episodes(tmp_path: Path) -> None:
     assert calls[-1] == ("idle", 404) and len(calls) == 6
 
 
+def _append_many(path: str, record_json: str, seeds: list[int]) -> None:
+    from dilu.eval.report import EpisodeRecord
+
+    log = EpisodeLog(path)
+    record = EpisodeRecord.model_validate_json(record_json)
+    for seed in seeds:
+        log.append(record.model_copy(update={"seed": seed}))
+
+
+def test_processes_appending_to_one_log_write_whole_lines(tmp_path: Path) -> None:
+    """Two evaluations of different agents into one folder must not cut each other's lines."""
+    import multiprocessing
+
+    report = evaluate(IDLE, TINY, SEEDS[:1], env_factory=tiny_env)
+    big = report.records[0].model_copy(update={"error": "x" * 300_000})  # longer than a pipe
+    path = tmp_path / "episodes.jsonl"
+    ctx = multiprocessing.get_context("fork")
+    workers = [
+        ctx.Process(
+            target=_append_many,
+            args=(str(path), big.model_dump_json(), list(range(w * 100, w * 100 + 15))),
+        )
+        for w in range(4)
+    ]
+    for p in workers:
+        p.start()
+    for p in workers:
+        p.join(timeout=120)
+        assert p.exitcode == 0
+    lines = path.read_text().splitlines()
+    assert len(lines) == 60
+    assert len(EpisodeLog(path).load()) == 60
+
+
 def test_report_only_runs_nothing(tmp_path: Path) -> None:
     evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
     teacher = AgentSpec(name="teacher", kind="teacher")

@@ -22,6 +22,11 @@ import shutil
 from pathlib import Path
 from typing import Any
 
+try:  # POSIX; elsewhere appends are not locked
+    import fcntl
+except ImportError:  # pragma: no cover - Windows
+    fcntl = None  # type: ignore[assignment]
+
 from pydantic import ValidationError
 
 from dilu.errors import ConfigError
@@ -97,30 +102,34 @@ class EpisodeLog:
         return records
 
     def append(self, record: EpisodeRecord) -> None:
-        """Write one record as a line and flush it to disk."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._drop_partial_line()
-        with open(self.path, "a", encoding="utf-8") as f:
-            f.write(record.model_dump_json() + "\n")
-            f.flush()
-            os.fsync(f.fileno())
+        """Write one record as a line and flush it to disk.
 
-    def _drop_partial_line(self) -> None:
-        if not self.path.exists():
+        The file is locked while the line is written (``flock``, where the platform has
+        it), so several processes evaluating different agents into the same directory
+        append whole lines and never cut each other's short.
+        """
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        line = (record.model_dump_json() + "\n").encode("utf-8")
+        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+        try:
+            if fcntl is not None:
+                fcntl.flock(fd, fcntl.LOCK_EX)
+            self._drop_partial_line(fd)
+            view = memoryview(line)
+            while view:
+                view = view[os.write(fd, view) :]
+            os.fsync(fd)
+        finally:
+            os.close(fd)  # releases the lock
+
+    def _drop_partial_line(self, fd: int) -> None:
+        """Cut a last line a crash left without its newline (called under the lock)."""
+        size = os.fstat(fd).st_size
+        if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
             return
-        with open(self.path, "rb+") as f:
-            f.seek(0, os.SEEK_END)
-            size = f.tell()
-            if size == 0:
-                return
-            f.seek(size - 1)
-            if f.read(1) == b"\n":
-                return
-            f.seek(0)
-            data = f.read()
-            keep = data.rfind(b"\n") + 1
-            logger.warning("%s: dropping an incomplete last line", self.path)
-            f.truncate(keep)
+        data = os.pread(fd, size, 0)
+        logger.warning("%s: dropping an incomplete last line", self.path)
+        os.ftruncate(fd, data.rfind(b"\n") + 1)
 
 
 class RunDirectory:
