@@ -134,6 +134,9 @@ def test_summary_computes_every_protocol_metric() -> None:
     assert (s.parsed, s.reasked, s.fallback) == (2, 1, 1)
     assert s.vetoed == 1
     assert s.memory_path == 1
+    md = EvaluationReport(records=[_record(completed), _record(crashed)]).to_markdown()
+    assert md.splitlines()[0].endswith("| vetoed / fast path |")
+    assert md.splitlines()[2].endswith("| 2 / 1 / 1 | 1 / 1 |")
 
 
 def test_errors_count_as_failures_and_untimed_latency_is_not_reported() -> None:
@@ -205,6 +208,7 @@ def test_report_tables_and_frames() -> None:
     assert len(report.summaries()) == 4
     md = report.to_markdown()
     assert md.count("\n| idle |") == 2 and "| 50% |" in md
+    assert "vetoed" not in md, "no vetoes or fast-path decisions: no column for them"
     assert "- The RL baseline is left out." in md
     df = report.to_dataframe()
     assert list(df["agent"]) == ["idle"] * 4 + ["dilu"] * 4

@@ -474,14 +474,21 @@ class EvaluationReport(_Model):
         return pd.DataFrame(rows)
 
     def to_markdown(self) -> str:
-        """The metrics as a markdown table, one row per (agent, setting), notes below."""
+        """The metrics as a markdown table, one row per (agent, setting), notes below.
+
+        A last column, vetoed / fast path, appears when any agent had a safety veto or a
+        fast-path decision.
+        """
+        summaries = self.summaries()
+        guarded = any(s.vetoed or s.memory_path for s in summaries)
         header = (
             "| agent | setting | episodes | SR | SS min / Q1 / median / Q3 / max | collisions "
             "| speed (m/s) | lane changes | latency p50 / p95 (s) | tokens in / out "
-            "| parsed / reasked / fallback |"
+            "| parsed / reasked / fallback |" + (" vetoed / fast path |" if guarded else "")
         )
-        lines = [header, "|" + "---|" * 11]
-        for s in self.summaries():
+        columns = 12 if guarded else 11
+        lines = [header, "|" + "---|" * columns]
+        for s in summaries:
             setting = s.setting if s.env_id == "highway-v0" else f"{s.setting} ({s.env_id})"
             episodes = str(s.episodes) + (f" ({s.errors} errors)" if s.errors else "")
             lines.append(
@@ -491,8 +498,9 @@ class EvaluationReport(_Model):
                 f"| {_fmt(s.latency_p50, '.2f')} / {_fmt(s.latency_p95, '.2f')} "
                 f"| {_fmt(s.prompt_tokens, '.0f')} / {_fmt(s.completion_tokens, '.0f')} "
                 f"| {s.parsed} / {s.reasked} / {s.fallback} |"
+                + (f" {s.vetoed} / {s.memory_path} |" if guarded else "")
             )
-        if not self.summaries():
+        if not summaries:
             lines.append("| (no episodes) |" + " |" * 10)
         text = "\n".join(lines) + "\n"
         if self.notes:
