@@ -22,8 +22,14 @@ from dilu.testing import ScriptedLLM, TinyEnvironment
 
 class PlainDescriptor(Descriptor):
     def describe(self, scene):
-        lead = min((o.x - scene.ego.x for o in scene.others if o.lane == scene.ego.lane
-                    and o.x > scene.ego.x), default=None)
+        lead = min(
+            (
+                o.x - scene.ego.x
+                for o in scene.others
+                if o.lane == scene.ego.lane and o.x > scene.ego.x
+            ),
+            default=None,
+        )
         return ScenarioText(
             description=f"lane {scene.ego.lane}, speed {scene.ego.speed:.0f}, lead {lead}",
             actions="\n".join(f"{a.value} {a.name}" for a in scene.available_actions),
@@ -73,8 +79,9 @@ def test_reask_uses_choices_and_counts_tokens():
     d = _agent(llm).decide(TinyEnvironment().reset(0))
     assert d.status is DecodeStatus.REASKED and d.action is Action.IDLE and d.llm_calls == 2
     _, settings = llm.requests[1]
-    assert settings is not None and settings.choices == [str(a.value) for a in
-                                                         TinyEnvironment().reset(0).available_actions]
+    assert settings is not None and settings.choices == [
+        str(a.value) for a in TinyEnvironment().reset(0).available_actions
+    ]
     assert llm.requests[1][0][-2].role == "assistant"
 
 
@@ -93,9 +100,15 @@ def test_failed_reask_falls_back():
 
 def test_recall_places_experiences_in_prompt():
     mem = ListMemory()
-    exp = Experience(key="lane 1", scenario="an earlier scene", actions="1 IDLE",
-                     reasoning="Keep going.\nFinal decision: 1", action=Action.IDLE,
-                     kind=ExperienceKind.SEED, provenance=Provenance(source="seed"))
+    exp = Experience(
+        key="lane 1",
+        scenario="an earlier scene",
+        actions="1 IDLE",
+        reasoning="Keep going.\nFinal decision: 1",
+        action=Action.IDLE,
+        kind=ExperienceKind.SEED,
+        provenance=Provenance(source="seed"),
+    )
     mem.add([exp])
     llm = ScriptedLLM.always(1)
     d = _agent(llm, mem, few_shot=2).decide(TinyEnvironment().reset(0))
@@ -107,8 +120,18 @@ def test_recall_places_experiences_in_prompt():
 
 def test_zero_shot_when_few_shot_is_zero():
     mem = ListMemory()
-    mem.add([Experience(key="lane 1", scenario="x", reasoning="y", action=Action.IDLE,
-                        kind=ExperienceKind.SEED, provenance=Provenance(source="seed"))])
+    mem.add(
+        [
+            Experience(
+                key="lane 1",
+                scenario="x",
+                reasoning="y",
+                action=Action.IDLE,
+                kind=ExperienceKind.SEED,
+                provenance=Provenance(source="seed"),
+            )
+        ]
+    )
     d = _agent(ScriptedLLM.always(1), mem, few_shot=0).decide(TinyEnvironment().reset(0))
     assert d.recalled_ids == [] and len(d.prompt) == 2
 

@@ -9,18 +9,45 @@ SECRET = "sk-test-very-secret-key-123"
 
 
 def _drive(server, out, *extra):
-    return main([
-        "drive", "--llm", "openai", "--base-url", server.base_url, "--model", "fake-model",
-        "--memory", "none", "--env-id", "highway-fast-v0", "--out", str(out), "--quiet",
-        "--timeout", "0.5", "--max-retries", "1", *extra,
-    ])
+    return main(
+        [
+            "drive",
+            "--llm",
+            "openai",
+            "--base-url",
+            server.base_url,
+            "--model",
+            "fake-model",
+            "--memory",
+            "none",
+            "--env-id",
+            "highway-fast-v0",
+            "--out",
+            str(out),
+            "--quiet",
+            "--timeout",
+            "0.5",
+            "--max-retries",
+            "1",
+            *extra,
+        ]
+    )
 
 
 def test_drive_against_a_local_server_writes_its_files(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("DILU_TEST_KEY", SECRET)
     with FakeOpenAIServer(reply="Lead is far.\nFinal decision: 1", api_key=SECRET) as server:
-        code = _drive(server, tmp_path, "--seeds", "5838", "2421", "--max-steps", "3",
-                      "--api-key-env", "DILU_TEST_KEY")
+        code = _drive(
+            server,
+            tmp_path,
+            "--seeds",
+            "5838",
+            "2421",
+            "--max-steps",
+            "3",
+            "--api-key-env",
+            "DILU_TEST_KEY",
+        )
     assert code == 0
     printed = capsys.readouterr().out
     assert "seed 5838: success steps" in printed and "seed 2421" in printed

@@ -35,9 +35,14 @@ def _car(i, lane, x, speed):
 
 
 def _exp(action, key="k"):
-    return Experience(key=key, scenario="s", reasoning=f"Final decision: {action.value}",
-                      action=action, kind=ExperienceKind.SUCCESS,
-                      provenance=Provenance(source="episode"))
+    return Experience(
+        key=key,
+        scenario="s",
+        reasoning=f"Final decision: {action.value}",
+        action=action,
+        kind=ExperienceKind.SUCCESS,
+        provenance=Provenance(source="episode"),
+    )
 
 
 def _recall(*pairs):
@@ -50,9 +55,10 @@ def test_fast_path_rule():
     assert fp.choose(_recall((Action.IDLE, 0.99), (Action.IDLE, 0.90)), ALL) is None  # too far
     assert fp.choose(_recall((Action.IDLE, 0.99), (Action.SLOWER, 0.99)), ALL) is None  # disagree
     assert fp.choose(_recall((Action.IDLE, 0.99)), ALL) is None  # too few
-    assert fp.choose(_recall((Action.LANE_LEFT, 0.99), (Action.LANE_LEFT, 0.99)),
-                     [Action.IDLE]) is None  # unavailable now
-
+    assert (
+        fp.choose(_recall((Action.LANE_LEFT, 0.99), (Action.LANE_LEFT, 0.99)), [Action.IDLE])
+        is None
+    )  # unavailable now
 
 
 def _memory(recalls):
@@ -130,7 +136,7 @@ def test_vetoes_become_corrections():
     assert vetoed, "always-FASTER behind a slower car must be vetoed at least once"
     corrections = veto_corrections(result)
     assert len(corrections) == len(vetoed)
-    for step, exp in zip(vetoed, corrections):
+    for step, exp in zip(vetoed, corrections, strict=True):
         assert exp.action is step.decision.action and exp.action is not Action.FASTER
         assert exp.kind is ExperienceKind.CORRECTION and exp.provenance.frame == step.step
         assert exp.reasoning.rstrip().endswith(f"Final decision: {exp.action.value}")

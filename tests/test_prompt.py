@@ -4,8 +4,13 @@ from dilu.types import Action, Experience, ExperienceKind, Provenance, ScenarioT
 
 def _exp(i):
     return Experience(
-        key=f"k{i}", scenario=f"scenario {i}", actions="1 IDLE", reasoning=f"reason {i}",
-        action=Action.IDLE, kind=ExperienceKind.SEED, provenance=Provenance(source="seed"),
+        key=f"k{i}",
+        scenario=f"scenario {i}",
+        actions="1 IDLE",
+        reasoning=f"reason {i}",
+        action=Action.IDLE,
+        kind=ExperienceKind.SEED,
+        provenance=Provenance(source="seed"),
     )
 
 

@@ -569,8 +569,19 @@ def test_dilu_memory_import_trajectories_command(tmp_path, capsys):
 
     files = write_synthetic_recording(tmp_path / "data")
     out = tmp_path / "mem"
-    code = main(["memory", "import-trajectories", str(files.tracks), "--format", "tracks-csv",
-                 "--out", str(out), "--limit", "20"])
+    code = main(
+        [
+            "memory",
+            "import-trajectories",
+            str(files.tracks),
+            "--format",
+            "tracks-csv",
+            "--out",
+            str(out),
+            "--limit",
+            "20",
+        ]
+    )
     assert code == 0
     store = FaissMemoryStore.open(out)
     assert len(store) == 20

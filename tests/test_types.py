@@ -15,9 +15,14 @@ def test_action_ids_match_highway_env():
 
 
 def test_records_round_trip_json():
-    exp = Experience(key="k", scenario="s", reasoning="r", action=Action.FASTER,
-                     kind=ExperienceKind.CORRECTION,
-                     provenance=Provenance(source="teacher", seed=3, frame=2))
+    exp = Experience(
+        key="k",
+        scenario="s",
+        reasoning="r",
+        action=Action.FASTER,
+        kind=ExperienceKind.CORRECTION,
+        provenance=Provenance(source="teacher", seed=3, frame=2),
+    )
     again = Experience.model_validate_json(exp.model_dump_json())
     assert again == exp
     ep = EpisodeResult(seed=1, setting="x", outcome=EpisodeOutcome.ERROR, error="boom")

@@ -108,10 +108,15 @@ class ActionDecoder(ABC):
                 texts.append(answer)
                 action = self.parse(answer, avail)
                 if action is not None:
-                    return DecodeResult(action=action, status=DecodeStatus.REASKED, reask_texts=texts)
+                    return DecodeResult(
+                        action=action, status=DecodeStatus.REASKED, reask_texts=texts
+                    )
                 error = _why_rejected(answer)
         return DecodeResult(
-            action=self.fallback(avail), status=DecodeStatus.FALLBACK, reask_texts=texts, error=error
+            action=self.fallback(avail),
+            status=DecodeStatus.FALLBACK,
+            reask_texts=texts,
+            error=error,
         )
 
 

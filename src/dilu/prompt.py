@@ -60,9 +60,7 @@ class PromptBuilder:
         shot_order: ShotOrder = "stable",
     ) -> None:
         if shot_order not in ("similarity", "stable"):
-            raise ConfigError(
-                f"shot_order must be 'similarity' or 'stable', got {shot_order!r}"
-            )
+            raise ConfigError(f"shot_order must be 'similarity' or 'stable', got {shot_order!r}")
         self.system_prompt = system_prompt
         self.intention = intention
         self.shot_order: ShotOrder = shot_order

@@ -69,7 +69,9 @@ def _margin(judge: TeacherDriver, scene: Scene, action: Action) -> tuple[bool, f
     return (a.safe, ttc, gap)
 
 
-def veto_corrections(episode: EpisodeResult, judge: TeacherDriver | None = None) -> list[Experience]:
+def veto_corrections(
+    episode: EpisodeResult, judge: TeacherDriver | None = None
+) -> list[Experience]:
     """Turn the vetoed decisions of ``episode`` into correction experiences.
 
     Each keeps the scenario the agent saw as its key, the action the guard put in

@@ -123,8 +123,9 @@ def run(args: argparse.Namespace) -> int:
                             flush=True,
                         )
 
-                result = agent.run_episode(env, seed, max_steps=args.max_steps, on_step=on_step,
-                                           frames=frames)
+                result = agent.run_episode(
+                    env, seed, max_steps=args.max_steps, on_step=on_step, frames=frames
+                )
                 summary = _summary(result)
                 summaries.append(summary)
                 print(
@@ -135,8 +136,9 @@ def run(args: argparse.Namespace) -> int:
                 if frames:
                     from dilu.eval.video import write_video
 
-                    path = write_video(frames, out / f"episode-{seed}.mp4",
-                                       fps=setting.policy_frequency)
+                    path = write_video(
+                        frames, out / f"episode-{seed}.mp4", fps=setting.policy_frequency
+                    )
                     print(f"  video: {path}")
     finally:
         env.close()

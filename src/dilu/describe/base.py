@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 
-from dilu.types import Scene, ScenarioText
+from dilu.types import ScenarioText, Scene
 
 __all__ = ["Descriptor"]
 

@@ -46,9 +46,7 @@ class TinyEnvironment(Environment):
         """Place the ego in the middle lane and the other cars ahead, by ``seed``."""
         rng = random.Random(seed)
         level = len(self.speed_levels) // 2
-        ego = VehicleState(
-            id=0, lane=self.lanes // 2, x=0.0, y=0.0, speed=self.speed_levels[level]
-        )
+        ego = VehicleState(id=0, lane=self.lanes // 2, x=0.0, y=0.0, speed=self.speed_levels[level])
         others = [
             VehicleState(
                 id=i + 1,
@@ -60,8 +58,14 @@ class TinyEnvironment(Environment):
             for i in range(self.cars)
         ]
         self._scene = self._with_lanes(
-            Scene(lanes_count=self.lanes, ego=ego, others=others, available_actions=[],
-                  speed_levels=list(self.speed_levels), ego_speed_level=level)
+            Scene(
+                lanes_count=self.lanes,
+                ego=ego,
+                others=others,
+                available_actions=[],
+                speed_levels=list(self.speed_levels),
+                ego_speed_level=level,
+            )
         )
         self._done = False
         return self._scene
@@ -91,14 +95,20 @@ class TinyEnvironment(Environment):
         step = scene.step + 1
         new = self._with_lanes(
             scene.model_copy(
-                update={"step": step, "time": float(step), "ego": ego, "others": others,
-                        "ego_speed_level": level}
+                update={
+                    "step": step,
+                    "time": float(step),
+                    "ego": ego,
+                    "others": others,
+                    "ego_speed_level": level,
+                }
             )
         )
         self._scene = new
         self._done = crashed or step >= (self.max_decisions or step)
-        return StepOutcome(scene=new, reward=0.0 if crashed else 1.0, crashed=crashed,
-                           done=self._done)
+        return StepOutcome(
+            scene=new, reward=0.0 if crashed else 1.0, crashed=crashed, done=self._done
+        )
 
     def _with_lanes(self, scene: Scene) -> Scene:
         avail = [Action.IDLE]
