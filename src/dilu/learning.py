@@ -25,7 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from dilu.config import PROTOCOL_SEEDS
 from dilu.episode import StepCallback
 from dilu.errors import ConfigError, MissingDependencyError
-from dilu.memory._durable import atomic_write, fsync_dir
+from dilu.memory._durable import atomic_write, fsync_dir, lock_exclusive
 from dilu.memory.base import MemoryStore
 from dilu.reflect.base import Rejection
 from dilu.reflect.success import SuccessSampler
@@ -523,11 +523,7 @@ class _FileLock:
     def __init__(self, path: Path) -> None:
         self._file = open(path, "a+b")  # noqa: SIM115 - held for the run
         try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not POSIX: no advisory lock
-            return
-        try:
-            fcntl.flock(self._file.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+            lock_exclusive(self._file.fileno(), wait=False)
         except OSError:
             self._file.close()
             raise ConfigError(

@@ -22,15 +22,11 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-try:  # POSIX; elsewhere appends are not locked
-    import fcntl
-except ImportError:  # pragma: no cover - Windows
-    fcntl = None  # type: ignore[assignment]
-
 from pydantic import ValidationError
 
 from dilu.errors import ConfigError
 from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
+from dilu.memory._durable import lock_exclusive
 
 __all__ = ["EPISODES_FILE", "EpisodeLog", "RunDirectory", "environment_versions"]
 
@@ -112,8 +108,7 @@ class EpisodeLog:
         line = (record.model_dump_json() + "\n").encode("utf-8")
         fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
         try:
-            if fcntl is not None:
-                fcntl.flock(fd, fcntl.LOCK_EX)
+            lock_exclusive(fd)
             self._drop_partial_line(fd)
             view = memoryview(line)
             while view:

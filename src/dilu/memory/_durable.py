@@ -14,7 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["atomic_write", "fsync_dir", "fsync_file", "sha256_file"]
+__all__ = ["atomic_write", "fsync_dir", "fsync_file", "lock_exclusive", "sha256_file"]
 
 
 def fsync_file(path: Path) -> None:
@@ -35,6 +35,22 @@ def fsync_dir(path: Path) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)
+
+
+def lock_exclusive(fd: int, *, wait: bool = True) -> bool:
+    """Take an exclusive advisory lock (``flock``) on an open file; closing it releases it.
+
+    Returns ``False`` where the platform has no ``flock`` (nothing is locked there).
+
+    Raises:
+        OSError: ``wait`` is false and another process holds the lock.
+    """
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: no advisory lock
+        return False
+    fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return True
 
 
 def sha256_file(path: Path) -> str:

@@ -36,7 +36,7 @@ from typing import Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dilu.errors import MemoryCorruptError, MemoryStoreError
-from dilu.memory._durable import fsync_dir, fsync_file, sha256_file
+from dilu.memory._durable import fsync_dir, fsync_file, lock_exclusive, sha256_file
 from dilu.types import ExperienceKind
 
 __all__ = [
@@ -205,11 +205,7 @@ class _DirLock:
 
     def __enter__(self) -> _DirLock:
         self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, 0o644)
-        try:
-            import fcntl
-        except ImportError:  # pragma: no cover - not POSIX
-            return self
-        fcntl.flock(self._fd, fcntl.LOCK_EX)
+        lock_exclusive(self._fd)
         return self
 
     def __exit__(self, *exc: object) -> None:
