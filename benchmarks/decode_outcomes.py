@@ -19,44 +19,41 @@ from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
+from dilu.eval.output import EPISODES_FILE, EpisodeLog
+from dilu.learning import EPISODES_DIR
+from dilu.types import DecisionPath, EpisodeResult
+
 STATUSES = ("parsed", "reasked", "fallback")
 
 
 def _eval_rows(folder: Path) -> Iterator[tuple[str, str]]:
     """(agent, status) of every LLM decision in an eval folder's episode log."""
-    with (folder / "episodes.jsonl").open(encoding="utf-8") as f:
-        for line in f:
-            if not line.strip():
-                continue
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:  # a partial last line of a killed run
-                continue
-            agent = rec["agent"]["name"]
-            for status, path in zip(rec["statuses"], rec["paths"], strict=True):
-                if path == "llm":
-                    yield agent, status
+    # EpisodeLog reads the log as a resumed run does: a cut-off last line is skipped
+    # and a retried episode counts once (its last line).
+    for record in EpisodeLog(folder / EPISODES_FILE).load().values():
+        for status, path in zip(record.statuses, record.paths, strict=True):
+            if path is DecisionPath.LLM:
+                yield record.agent.name, status.value
 
 
 def _learn_rows(folder: Path) -> Iterator[tuple[str, str]]:
     """(agent, status) of every LLM decision in a learning folder's episode files."""
     config = json.loads((folder / "config.json").read_text(encoding="utf-8"))
     agent = str(config.get("agent", "learning"))
-    for path in sorted((folder / "episodes").glob("seed-*.json")):
-        episode = json.loads(path.read_text(encoding="utf-8"))
-        for step in episode["steps"]:
-            decision = step["decision"]
-            if decision.get("path", "llm") == "llm":
-                yield agent, decision["status"]
+    for path in sorted((folder / EPISODES_DIR).glob("seed-*.json")):
+        episode = EpisodeResult.model_validate_json(path.read_text(encoding="utf-8"))
+        for step in episode.steps:
+            if step.decision.path is DecisionPath.LLM:
+                yield agent, step.decision.status.value
 
 
 def count(folders: list[Path], agents: set[str] | None) -> dict[tuple[str, str], Counter[str]]:
     """Decode outcomes per (folder, agent)."""
     table: dict[tuple[str, str], Counter[str]] = {}
     for folder in folders:
-        if (folder / "episodes.jsonl").is_file():
+        if (folder / EPISODES_FILE).is_file():
             rows = _eval_rows(folder)
-        elif (folder / "episodes").is_dir() and (folder / "config.json").is_file():
+        elif (folder / EPISODES_DIR).is_dir() and (folder / "config.json").is_file():
             rows = _learn_rows(folder)
         else:
             raise SystemExit(
