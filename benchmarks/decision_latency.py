@@ -34,14 +34,13 @@ import numpy as np
 
 from dilu.agent import DriverAgent
 from dilu.decode import FinalLineDecoder
-from dilu.describe.highway import HighwayDescriptor
 from dilu.envs.highway import HighwayEnvironment
 from dilu.llm.base import LLMClient
 from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.memory.base import Embedder
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.prompt import PromptBuilder
+from dilu.prompt import PromptBuilder, prompt_options
 from dilu.types import Completion, GenerationSettings, Message, Scene, StepRecord
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -111,6 +110,12 @@ def main(argv=None):
     ap.add_argument("--max-tokens", type=int, default=None, help="default: the client's")
     ap.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: all)")
     ap.add_argument("--replay", type=int, default=20, help="prompts replayed per cache variant")
+    ap.add_argument(
+        "--description",
+        choices=("full", "compact"),
+        default="full",
+        help="scene description style (dilu.prompt.prompt_options)",
+    )
     ap.add_argument("--skip-text", action="store_true", help="skip the text-embedder pass")
     ap.add_argument("--out", type=Path, default=Path("/tmp/logs/decision_latency.json"))
     ap.add_argument("--memory-cache", type=Path, default=None, help="JSONL of teacher memories")
@@ -127,9 +132,12 @@ def main(argv=None):
         kwargs["max_tokens"] = args.max_tokens
     embedded = LlamaCppClient(**kwargs)
     llm = RecordingClient(embedded)
-    agent = DriverAgent(llm, memory, few_shot=args.few_shot)
+    agent = DriverAgent(llm, memory, few_shot=args.few_shot, **prompt_options(args.description))
     env = HighwayEnvironment(SETTING)
-    print(f"{len(experiences)} memories, model {llm.model_name}, threads {embedded.n_threads}")
+    print(
+        f"{len(experiences)} memories, model {llm.model_name}, threads {embedded.n_threads}, "
+        f"{args.description} description"
+    )
 
     per_decision = []
     records: list[StepRecord] = []
@@ -187,7 +195,7 @@ def main(argv=None):
         text_embedder = TimedEmbedder(SentenceTransformerEmbedder())
         text_memory = FaissMemoryStore(embedder=text_embedder)
         text_memory.add(experiences)
-        descriptor, builder, decoder = HighwayDescriptor(), PromptBuilder(), FinalLineDecoder()
+        descriptor, builder, decoder = agent.descriptor, agent.prompt_builder, FinalLineDecoder()
         for rec in records:
             t = time.perf_counter()
             text = descriptor.describe(rec.scene)
@@ -196,7 +204,7 @@ def main(argv=None):
             recalled = text_memory.search(text.key, args.few_shot, scene=rec.scene)
             t_recall = time.perf_counter() - t
             t = time.perf_counter()
-            builder.build(text, [r.experience for r in recalled])
+            builder.build(text, agent.examples(recalled))
             t_prompt = time.perf_counter() - t
             t = time.perf_counter()
             decoder.decode(rec.decision.raw_text, rec.scene.available_actions)
@@ -215,13 +223,15 @@ def main(argv=None):
     # Prompt processing with and without prefix reuse, replayed side by side.
     replay = {"reuse": [], "no_reuse": [], "stable_order": []}
     prompts = [r.decision.prompt for r in records if r.decision.prompt][: args.replay]
-    stable_builder = StableOrderBuilder()
-    descriptor = HighwayDescriptor()
+    stable_builder = StableOrderBuilder(
+        system_prompt=agent.prompt_builder.system_prompt, intention=agent.intention
+    )
+    descriptor = agent.descriptor
     stable_prompts = []
     for rec in records[: len(prompts)]:
         text = descriptor.describe(rec.scene)
         recalled = memory.search(text.key, args.few_shot, scene=rec.scene)
-        stable_prompts.append(stable_builder.build(text, [r.experience for r in recalled]))
+        stable_prompts.append(stable_builder.build(text, agent.examples(recalled)))
     one = GenerationSettings(max_tokens=1)
     clients = {
         "reuse": LlamaCppClient(n_threads=args.threads),

@@ -181,3 +181,48 @@ def test_two_agents_side_by_side():
     b = _agent(ScriptedLLM.always(1))
     scene = TinyEnvironment().reset(0)
     assert a.decide(scene).action is Action.SLOWER and b.decide(scene).action is Action.IDLE
+
+
+def test_redescribe_examples_words_stored_scenes_like_the_question():
+    env = TinyEnvironment()
+    stored_scene = env.reset(3)
+    mem = ListMemory()
+    with_scene = Experience(
+        key="lane 1",
+        scenario="written long ago in another style",
+        actions="1 IDLE: keep going",
+        reasoning="Keep going.\nFinal decision: 1",
+        action=Action.IDLE,
+        kind=ExperienceKind.SUCCESS,
+        scene=stored_scene,
+        provenance=Provenance(source="learn"),
+    )
+    without_scene = with_scene.model_copy(
+        update={"id": "no-scene", "scene": None, "scenario": "kept as stored"}
+    )
+    mem.add([with_scene, without_scene])
+    scene = env.reset(0)
+    plain = _agent(ScriptedLLM.always(1), mem, few_shot=2).decide(scene)
+    redone = _agent(ScriptedLLM.always(1), mem, few_shot=2, redescribe_examples=True).decide(scene)
+    assert "written long ago" in "".join(m.content for m in plain.prompt)
+    shown = "".join(m.content for m in redone.prompt)
+    assert "written long ago" not in shown and "kept as stored" in shown
+    assert PlainDescriptor().describe(stored_scene).description in shown
+    assert "Keep going.\nFinal decision: 1" in shown  # reasoning shown unchanged
+    assert next(iter(mem)).scenario == "written long ago in another style"  # store untouched
+
+
+def test_compact_prompt_options_on_the_real_descriptor():
+    from dilu.describe.highway import HighwayDescriptor
+    from dilu.prompt import COMPACT_SYSTEM_PROMPT, prompt_options
+
+    options = prompt_options("compact", intention="Get home.")
+    agent = DriverAgent(ScriptedLLM.always(1), **options)
+    assert isinstance(agent.descriptor, HighwayDescriptor) and agent.descriptor.style == "compact"
+    assert agent.redescribe_examples and agent.intention == "Get home."
+    d = agent.decide(TinyEnvironment().reset(0))
+    assert d.prompt[0].content == COMPACT_SYSTEM_PROMPT
+    assert d.prompt[-1].content.startswith("Road: ")
+    assert prompt_options()["redescribe_examples"] is False
+    with pytest.raises(ConfigError, match="description must be 'full' or 'compact'"):
+        prompt_options("tiny")

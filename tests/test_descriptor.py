@@ -294,3 +294,54 @@ def test_actions_text_lists_ids_and_meanings() -> None:
     full = actions_text(ALL_ACTIONS).splitlines()
     assert [int(line.split()[0]) for line in full] == [0, 1, 2, 3, 4]
     assert all(f"{a.value} {a.name}: {a.meaning}" in full for a in Action)
+
+
+# --- compact style ---------------------------------------------------------------------
+
+
+def _pieces(text: str) -> int:
+    return len(re.findall(r"[A-Za-z]+|\d|[^\sA-Za-z\d]", text))
+
+
+def test_compact_style_states_the_same_facts_in_fewer_pieces() -> None:
+    s = busy_scene()
+    full = HighwayDescriptor().describe(s)
+    compact = HighwayDescriptor(style="compact").describe(s)
+    lines = compact.description.splitlines()
+    assert lines[0] == "Road: 4 lanes, 0 leftmost to 3 rightmost."
+    assert lines[1] == "You: lane 1, 23.4 m/s, acc 0.5, target level 5 of 5 (25.0 m/s)."
+    assert "Ahead: vehicle 1 at 31 m, 20.1 m/s, acc -0.4." in lines
+    assert "Right behind: vehicle 7 at 50 m, 30.3 m/s, acc -2.0." in lines
+    assert len(lines) == 8  # road, ego, six slots
+    for hidden in ("vehicle 2 ", "vehicle 8 ", "vehicle 9 "):
+        assert hidden not in compact.description
+    # Every vehicle id and number of the full text is in the compact one.
+    numbers = re.findall(r"-?\d+(?:\.\d+)?", full.description)
+    for n in set(numbers) - {"0", "3", "100", "200"}:  # lane numbering, position, reach
+        assert n in compact.description, n
+    assert compact.key == full.key
+    assert _pieces(compact.description) < 0.75 * _pieces(full.description)
+
+
+def test_compact_style_merges_a_missing_lane_and_says_empty_slots() -> None:
+    lonely = scene(car(0, 0, 0.0, 20.0, heading=-0.1), [car(1, 1, 300.0)], lanes=2)
+    text = HighwayDescriptor(style="compact").describe(lonely).description
+    assert "Left: no lane." in text.splitlines()
+    assert "Ahead: none within 100 m." in text and "Behind: none within 100 m." in text
+    assert "Right ahead: none within 100 m." in text
+    assert text.splitlines()[1].endswith(", moving left.")
+
+
+def test_compact_style_risk_facts_and_actions_on_one_line() -> None:
+    s = busy_scene().model_copy(update={"available_actions": [Action.SLOWER, Action.IDLE]})
+    out = HighwayDescriptor(style="compact", risk_facts=True).describe(s)
+    assert "Gap 26 m, closing at 3.3 m/s, time to collision 7.9 s." in out.description
+    assert out.actions == "1 IDLE, 4 SLOWER"
+    assert actions_text(ALL_ACTIONS, compact=True) == (
+        "0 LANE_LEFT, 1 IDLE, 2 LANE_RIGHT, 3 FASTER, 4 SLOWER"
+    )
+
+
+def test_descriptor_rejects_unknown_style() -> None:
+    with pytest.raises(ConfigError, match="style must be 'full' or 'compact'"):
+        HighwayDescriptor(style="short")  # type: ignore[arg-type]

@@ -232,5 +232,29 @@ def test_options_left_off_keep_old_fingerprints() -> None:
     assert "fast_path" in data
     from dilu.eval.report import fingerprint
 
-    del data["fast_path"], data["safety"]
+    del data["fast_path"], data["safety"], data["description"]
     assert spec.info().fingerprint == fingerprint(data)
+
+
+def test_compact_description_reaches_the_agent() -> None:
+    spec = AgentSpec(
+        name="a",
+        kind="dilu",
+        memory="seed",
+        llm=ScriptedLLMSpec(replies=["x"]),
+        description="compact",
+        risk_facts=True,
+    )
+    agent = spec.build()
+    assert isinstance(agent, DriverAgent) and agent.redescribe_examples
+    assert agent.descriptor.style == "compact" and agent.descriptor.risk_facts  # type: ignore[attr-defined]
+    plain = spec.model_copy(update={"description": "full"})
+    assert spec.info().fingerprint != plain.info().fingerprint
+    with pytest.raises(ConfigError, match="description"):
+        parse_config(
+            {
+                "name": "x",
+                "allow_scripted": True,
+                "agents": [{"name": "a", "kind": "dilu", "llm": SCRIPTED, "description": "short"}],
+            }
+        )

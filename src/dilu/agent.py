@@ -27,6 +27,7 @@ from dilu.types import (
     DecisionPath,
     DecodeStatus,
     EpisodeResult,
+    Experience,
     GenerationSettings,
     Message,
     Recall,
@@ -64,6 +65,11 @@ class DriverAgent(Policy):
             ``True`` uses `FastPath()` defaults. Off by default.
         safety: veto plainly unsafe actions with a physics check before they run;
             ``True`` uses `SafetyGuard()` (the teacher's tests). Off by default.
+        redescribe_examples: show each recalled experience that carries its scene
+            as ``descriptor`` words it now, instead of the text stored with it, so
+            the examples and the question read alike (for example when the
+            descriptor is compact and the memory was written in full sentences).
+            The stored reasoning and decision are shown unchanged. Off by default.
         name: recorded with results; defaults to ``dilu-<model>-<k>shot``.
     """
 
@@ -82,6 +88,7 @@ class DriverAgent(Policy):
         min_recall_score: float | None = None,
         fast_path: FastPath | bool | None = None,
         safety: SafetyGuard | bool | None = None,
+        redescribe_examples: bool = False,
         name: str | None = None,
     ) -> None:
         if few_shot < 0:
@@ -108,6 +115,7 @@ class DriverAgent(Policy):
         self.min_recall_score = min_recall_score
         self.fast_path = FastPath() if fast_path is True else (fast_path or None)
         self.safety = SafetyGuard() if safety is True else (safety or None)
+        self.redescribe_examples = redescribe_examples
         self.name = name or f"dilu-{llm.model_name}-{few_shot if memory else 0}shot"
 
     @property
@@ -165,7 +173,7 @@ class DriverAgent(Policy):
         recalled = recalled[: self.few_shot]
 
         t = time.perf_counter()
-        messages = self.prompt_builder.build(text, [r.experience for r in recalled])
+        messages = self.prompt_builder.build(text, self.examples(recalled))
         timings["prompt"] = time.perf_counter() - t
 
         completions: list[Completion] = []
@@ -219,6 +227,19 @@ class DriverAgent(Policy):
             error=error,
         )
         return self._guarded(scene, decision, started)
+
+    def examples(self, recalled: Sequence[Recall]) -> list[Experience]:
+        """The recalled experiences as the prompt shows them."""
+        shown = [r.experience for r in recalled]
+        if not self.redescribe_examples:
+            return shown
+        out = []
+        for exp in shown:
+            if exp.scene is not None:
+                text = self.descriptor.describe(exp.scene)
+                exp = exp.model_copy(update={"scenario": text.description, "actions": text.actions})
+            out.append(exp)
+        return out
 
     def _guarded(self, scene: Scene, decision: Decision, started: float) -> Decision:
         """Apply the safety guard, if any, and stamp the total latency."""

@@ -7,14 +7,20 @@ cache a prompt prefix (llama.cpp, vLLM) process it once.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Literal
+from typing import Any, Literal
 
 from dilu.config import DEFAULT_INTENTION
 from dilu.decode import DECISION_PREFIX
 from dilu.errors import ConfigError
 from dilu.types import Experience, Message, ScenarioText
 
-__all__ = ["DEFAULT_SYSTEM_PROMPT", "PromptBuilder", "ShotOrder"]
+__all__ = [
+    "COMPACT_SYSTEM_PROMPT",
+    "DEFAULT_SYSTEM_PROMPT",
+    "PromptBuilder",
+    "ShotOrder",
+    "prompt_options",
+]
 
 ShotOrder = Literal["similarity", "stable"]
 """How recalled experiences are laid out in the prompt (see `PromptBuilder`)."""
@@ -30,6 +36,26 @@ decide whether keeping or raising your speed is safe, and check the neighbouring
 before any lane change. Never pick an action that is not listed.
 End your answer with one line of exactly this form:
 {DECISION_PREFIX} <action id>"""
+
+
+COMPACT_SYSTEM_PROMPT = f"""\
+You are the driver of the ego car on a multi-lane highway. Once per second you pick one \
+meta-action for the ego car.
+Each question lists the road, your lane and speed, and the nearest vehicle ahead and \
+behind in your lane and in each neighbouring lane (distance along the road, speed in m/s, \
+acceleration in m/s²), then the actions available now with their ids: LANE_LEFT and \
+LANE_RIGHT change lane, IDLE keeps lane and speed, FASTER and SLOWER move the target speed \
+one level up or down.
+Reason step by step and briefly: look at the vehicle ahead in your lane and its speed, \
+decide whether keeping or raising your speed is safe, and check the neighbouring lanes \
+before any lane change. Never pick an action that is not listed.
+End your answer with one line of exactly this form:
+{DECISION_PREFIX} <action id>"""
+"""The system text for questions written by ``HighwayDescriptor(style="compact")``.
+
+Compact questions list actions by id and label only, so their meanings are said here,
+once, where a prefix-caching backend processes them once per episode.
+"""
 
 
 class PromptBuilder:
@@ -88,3 +114,37 @@ class PromptBuilder:
             Message(role="user", content=self.question(scenario.description, scenario.actions))
         )
         return messages
+
+
+def prompt_options(
+    description: str = "full",
+    *,
+    risk_facts: bool = False,
+    intention: str = DEFAULT_INTENTION,
+) -> dict[str, Any]:
+    """`DriverAgent` keyword arguments for a highway description style.
+
+    ``"full"`` is the default descriptor and prompt. ``"compact"`` pairs
+    ``HighwayDescriptor(style="compact")`` with `COMPACT_SYSTEM_PROMPT` and
+    re-describes recalled experiences compactly, so every question in the prompt
+    has the same short form. ``dilu drive --compact`` and the evaluation config's
+    ``description`` option use this.
+
+    Raises:
+        ConfigError: ``description`` is neither ``"full"`` nor ``"compact"``.
+    """
+    from dilu.describe.highway import HighwayDescriptor
+
+    if description not in ("full", "compact"):
+        raise ConfigError(f"description must be 'full' or 'compact', got {description!r}")
+    compact = description == "compact"
+    return {
+        "descriptor": HighwayDescriptor(
+            risk_facts=risk_facts, style="compact" if compact else "full"
+        ),
+        "prompt_builder": PromptBuilder(
+            system_prompt=COMPACT_SYSTEM_PROMPT if compact else DEFAULT_SYSTEM_PROMPT,
+            intention=intention,
+        ),
+        "redescribe_examples": compact,
+    }

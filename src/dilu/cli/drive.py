@@ -56,6 +56,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="add gaps, closing speeds and time to collision to the description",
     )
+    p.add_argument(
+        "--compact",
+        action="store_true",
+        help="describe scenes in short lines and actions on one line: fewer prompt tokens, "
+        "faster decisions (docs/embedded-llm.md)",
+    )
     p.add_argument("--quiet", action="store_true", help="print only each episode's result")
     add_llm_arguments(p)
     add_memory_arguments(p)
@@ -65,8 +71,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 def run(args: argparse.Namespace) -> int:
     """Run ``dilu drive``."""
     from dilu.agent import DriverAgent
-    from dilu.describe.highway import HighwayDescriptor
     from dilu.envs.highway import HighwayEnvironment
+    from dilu.prompt import prompt_options
 
     if args.max_steps is not None and args.max_steps < 1:
         raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
@@ -80,9 +86,12 @@ def run(args: argparse.Namespace) -> int:
     agent = DriverAgent(
         llm,
         memory,
-        descriptor=HighwayDescriptor(risk_facts=args.risk_facts),
         few_shot=args.few_shot,
-        intention=args.intention,
+        **prompt_options(
+            "compact" if args.compact else "full",
+            risk_facts=args.risk_facts,
+            intention=args.intention,
+        ),
     )
     config: dict[str, Any] = {
         "command": "drive",
@@ -96,6 +105,7 @@ def run(args: argparse.Namespace) -> int:
         "memory_size": len(memory) if memory is not None else 0,
         "intention": args.intention,
         "risk_facts": args.risk_facts,
+        "description": "compact" if args.compact else "full",
         "llm": llm_description(args),
         "python": platform.python_version(),
         "versions": package_versions(),

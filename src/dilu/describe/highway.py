@@ -7,13 +7,17 @@ same facts that fits a small text embedder's window.
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 from dilu.describe.base import Descriptor
 from dilu.describe.neighbours import SLOTS, Neighbour, Slot, find_neighbours, slot_lane
 from dilu.errors import ConfigError
 from dilu.types import Action, ScenarioText, Scene, VehicleState
 
-__all__ = ["HighwayDescriptor", "actions_text", "lane_words"]
+__all__ = ["DescriptionStyle", "HighwayDescriptor", "actions_text", "lane_words"]
+
+DescriptionStyle = Literal["full", "compact"]
+"""How `HighwayDescriptor` words a scene: ``"full"`` sentences or ``"compact"`` lines."""
 
 _ORDINALS = (
     "first",
@@ -48,6 +52,8 @@ _KEY_NAME: dict[Slot, str] = {
     "right_ahead": "right ahead",
     "right_behind": "right behind",
 }
+
+_COMPACT_NAME: dict[Slot, str] = {slot: name.capitalize() for slot, name in _KEY_NAME.items()}
 
 
 def _ordinal(n: int) -> str:
@@ -89,12 +95,17 @@ def lane_words(lane: int, lanes_count: int) -> str:
     return f"the {_ordinal(from_right)} lane from the right"
 
 
-def actions_text(actions: list[Action]) -> str:
-    """List actions one per line with id, label and meaning, in id order.
+def actions_text(actions: list[Action], compact: bool = False) -> str:
+    """List actions with id and label, in id order.
 
-    Example line: ``4 SLOWER: decelerate to the next lower speed level``.
+    Full (default): one per line with its meaning, e.g.
+    ``4 SLOWER: decelerate to the next lower speed level``. Compact: one line,
+    ids and labels only, e.g. ``0 LANE_LEFT, 1 IDLE, 4 SLOWER``.
     """
-    return "\n".join(f"{a.value} {a.label}: {a.meaning}" for a in sorted(set(actions)))
+    ordered = sorted(set(actions))
+    if compact:
+        return ", ".join(f"{a.value} {a.label}" for a in ordered)
+    return "\n".join(f"{a.value} {a.label}: {a.meaning}" for a in ordered)
 
 
 def _num(value: float, digits: int) -> str:
@@ -137,28 +148,44 @@ class HighwayDescriptor(Descriptor):
     different). It ignores ``risk_facts``, so keys stay comparable between
     descriptors that differ only in that option.
 
+    ``style="compact"`` states the same facts (vehicle ids, distances, speeds,
+    accelerations, drift, risk facts when on) in one short line per slot, and
+    the actions on one line, for about a third of the tokens (docs/embedded-llm.md
+    measures it): prompt length is what a small local model's decision time
+    grows with. The key is the same in both styles.
+
     Args:
         perception_distance: how far ahead and behind to look (m).
         risk_facts: also state gap, closing speed and time to collision per
             neighbour. The paper leaves these out, so the default is off.
+        style: ``"full"`` (default, sentences) or ``"compact"`` (short lines).
 
     Raises:
-        ConfigError: ``perception_distance`` is not a positive finite number.
+        ConfigError: ``perception_distance`` is not a positive finite number, or
+            ``style`` is unknown.
     """
 
-    def __init__(self, perception_distance: float = 100.0, risk_facts: bool = False) -> None:
+    def __init__(
+        self,
+        perception_distance: float = 100.0,
+        risk_facts: bool = False,
+        style: DescriptionStyle = "full",
+    ) -> None:
         if not (perception_distance > 0 and math.isfinite(perception_distance)):
             raise ConfigError(
                 "perception_distance must be a positive number of metres, "
                 f"got {perception_distance!r}"
             )
+        if style not in ("full", "compact"):
+            raise ConfigError(f"style must be 'full' or 'compact', got {style!r}")
         self.perception_distance = float(perception_distance)
         self.risk_facts = risk_facts
+        self.style: DescriptionStyle = style
 
     def __repr__(self) -> str:
         return (
             f"HighwayDescriptor(perception_distance={self.perception_distance!r}, "
-            f"risk_facts={self.risk_facts!r})"
+            f"risk_facts={self.risk_facts!r}, style={self.style!r})"
         )
 
     def describe(self, scene: Scene) -> ScenarioText:
@@ -168,11 +195,58 @@ class HighwayDescriptor(Descriptor):
             ConfigError: the ego's lane is not on the scene's road.
         """
         neighbours = find_neighbours(scene, self.perception_distance)
+        compact = self.style == "compact"
+        describe = self._compact_description if compact else self._description
         return ScenarioText(
-            description=self._description(scene, neighbours),
-            actions=actions_text(scene.available_actions),
+            description=describe(scene, neighbours),
+            actions=actions_text(scene.available_actions, compact=compact),
             key=self._key(scene, neighbours),
         )
+
+    def _compact_description(self, scene: Scene, neighbours: dict[Slot, Neighbour | None]) -> str:
+        ego = scene.ego
+        n = scene.lanes_count
+        road = "1 lane (lane 0)" if n == 1 else f"{n} lanes, 0 leftmost to {n - 1} rightmost"
+        ego_line = (
+            f"You: lane {ego.lane}, {_num(ego.speed, 1)} m/s, acc {_num(ego.acceleration, 1)}"
+        )
+        level = scene.ego_speed_level
+        if scene.speed_levels and level is not None and 0 <= level < len(scene.speed_levels):
+            ego_line += (
+                f", target level {level + 1} of {len(scene.speed_levels)} "
+                f"({_num(scene.speed_levels[level], 1)} m/s)"
+            )
+        drift = _drift(ego)
+        if drift is not None:
+            ego_line += f", moving {drift}"
+        lines = [f"Road: {road}.", ego_line + "."]
+        reach = _num(self.perception_distance, 0)
+        for side in ("", "left_", "right_"):
+            ahead: Slot = f"{side}ahead"  # type: ignore[assignment]
+            behind: Slot = f"{side}behind"  # type: ignore[assignment]
+            if slot_lane(scene, ahead) is None:
+                lines.append(f"{side[:-1].capitalize()}: no lane.")
+                continue
+            for slot in (ahead, behind):
+                said = self._compact_slot(neighbours[slot], reach)
+                lines.append(f"{_COMPACT_NAME[slot]}: {said}")
+        return "\n".join(lines)
+
+    def _compact_slot(self, neighbour: Neighbour | None, reach: str) -> str:
+        if neighbour is None:
+            return f"none within {reach} m."
+        v = neighbour.vehicle
+        text = (
+            f"vehicle {v.id} at {_num(neighbour.distance_m, 0)} m, {_num(v.speed, 1)} m/s, "
+            f"acc {_num(v.acceleration, 1)}"
+        )
+        drift = _drift(v)
+        if drift is not None:
+            text += f", moving {drift}"
+        text += "."
+        if self.risk_facts:
+            text += " " + _risk_sentence(neighbour)
+        return text
 
     def _description(self, scene: Scene, neighbours: dict[Slot, Neighbour | None]) -> str:
         ego = scene.ego

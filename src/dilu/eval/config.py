@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Annotated, Any, Literal
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS, SETTINGS, HighwaySetting, resolve_setting
+from dilu.describe.highway import DescriptionStyle
 from dilu.errors import ConfigError
 from dilu.eval.memory import SEED_MEMORY, memory_subset
 from dilu.eval.report import AgentInfo, Detail, fingerprint
@@ -221,6 +222,10 @@ class AgentSpec(_Spec):
         shots: experiences recalled into each prompt.
         intention: the driving intention stated in every question.
         risk_facts: add gaps, closing speeds and time to collision to the description.
+        description: ``"full"`` (default) or ``"compact"``: the scene in short lines
+            and the actions on one line (`HighwayDescriptor` ``style``), with the
+            action meanings in the system text and the recalled examples described
+            the same way; fewer prompt tokens per decision.
         fast_path: act on close, agreeing recalled experiences without the LLM
             (`dilu.FastPath`); ``true`` uses its defaults, a table sets ``min_score``
             and ``min_agree``. Needs a memory.
@@ -238,6 +243,7 @@ class AgentSpec(_Spec):
     shots: int = Field(3, ge=0)
     intention: str = DEFAULT_INTENTION
     risk_facts: bool = False
+    description: DescriptionStyle = "full"
     fast_path: bool | FastPath = False
     safety: bool = False
     model_path: str | None = None
@@ -314,6 +320,8 @@ class AgentSpec(_Spec):
         for option in ("fast_path", "safety"):
             if data[option] is False:
                 del data[option]
+        if data["description"] == "full":
+            del data["description"]
         return data
 
     def check(self) -> None:
@@ -361,7 +369,7 @@ class AgentSpec(_Spec):
 
     def _build_dilu(self) -> Policy:
         from dilu.agent import DriverAgent
-        from dilu.describe.highway import HighwayDescriptor
+        from dilu.prompt import prompt_options
 
         memory = None if self.zero_shot else self._memory()
         spec = self.llm_spec()
@@ -369,12 +377,13 @@ class AgentSpec(_Spec):
         return DriverAgent(
             llm,
             memory,
-            descriptor=HighwayDescriptor(risk_facts=self.risk_facts),
             few_shot=0 if memory is None else self.shots,
-            intention=self.intention,
             fast_path=self.fast_path,
             safety=self.safety,
             name=self.name,
+            **prompt_options(
+                self.description, risk_facts=self.risk_facts, intention=self.intention
+            ),
         )
 
     def _memory(self) -> MemoryStore:
