@@ -116,3 +116,15 @@ def test_bad_arguments_give_clear_errors(tmp_path, capsys):
     assert "--model" in capsys.readouterr().err
     assert main(["drive", "--setting", "nowhere", "--out", str(tmp_path)]) == 2
     assert "lane-L-density-D" in capsys.readouterr().err
+
+
+def test_compact_flag_sends_compact_questions(tmp_path):
+    with FakeOpenAIServer(reply="Lead is far.\nFinal decision: 1") as server:
+        code = _drive(server, tmp_path, "--seeds", "5838", "--max-steps", "1", "--compact")
+    assert code == 0
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["description"] == "compact"
+    decision = _decisions(tmp_path)[0]
+    question = decision["prompt"][-1]["content"]
+    assert question.startswith("Road: ") and "\nAhead: " in question
+    assert "LANE_LEFT and LANE_RIGHT change lane" in decision["prompt"][0]["content"]

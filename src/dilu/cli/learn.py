@@ -106,6 +106,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="keep at most N success frames per episode, evenly spread (default: no limit)",
     )
     p.add_argument("--no-success", action="store_true", help="keep no success memories")
+    p.add_argument(
+        "--compact",
+        action="store_true",
+        help="describe scenes in short lines (as dilu drive --compact); stored experiences "
+        "keep the text the agent read",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
     p.add_argument(
         "--out",
@@ -201,6 +207,7 @@ def run(args: argparse.Namespace) -> int:
     from dilu.agent import DriverAgent
     from dilu.envs.highway import HighwayEnvironment
     from dilu.learning import LearningEpisode, learn, plot_learning
+    from dilu.prompt import prompt_options
     from dilu.reflect.success import SuccessSampler
 
     if args.max_steps is not None and args.max_steps < 1:
@@ -237,7 +244,13 @@ def run(args: argparse.Namespace) -> int:
     llm = _build_llm(args)
     memory = open_or_create_store(Path(args.memory), args.embedder)
     staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
-    agent = DriverAgent(llm, memory, reflector=build_reflector(args, llm), few_shot=args.few_shot)
+    agent = DriverAgent(
+        llm,
+        memory,
+        reflector=build_reflector(args, llm),
+        few_shot=args.few_shot,
+        **prompt_options("compact" if args.compact else "full"),
+    )
     config: dict[str, Any] = {
         "command": "learn",
         "setting": setting.model_dump(mode="json"),
@@ -247,6 +260,7 @@ def run(args: argparse.Namespace) -> int:
         **stores,
         "memory_size_at_start": len(memory),
         "few_shot": args.few_shot,
+        "description": "compact" if args.compact else "full",
         "reflector": args.reflector,
         "lookback": args.lookback,
         "teacher_check": args.teacher_check,
