@@ -182,6 +182,28 @@ def test_sampler_skips_junk_frames_and_says_why() -> None:
     ]
 
 
+def test_sampler_skips_reasoning_about_vehicles_the_scene_does_not_have() -> None:
+    scenario = ScenarioText(
+        description="Vehicle 4 in your lane, 30 m ahead.\nLeft ahead: vehicle 12 at 9 m.",
+        actions="acts",
+        key="k",
+    )
+    grounded = "Vehicle 4 is far and vehicle 12 is beside me.\nFinal decision: 1"
+    invented = "Vehicle 1 is 11 m ahead, vehicle 4 is far.\nFinal decision: 1"
+    steps = [
+        _step(0, Action.IDLE, scenario=scenario, raw_text=grounded),
+        _step(1, Action.IDLE, scenario=scenario, raw_text=invented),
+    ]
+    episode = _episode(steps, EpisodeOutcome.COMPLETED)
+    sample = SuccessSampler(every=1).sample(episode)
+    assert [e.provenance.frame for e in sample.experiences] == [0]
+    (rejected,) = sample.rejected
+    assert (rejected.step, rejected.reason) == (1, "ungrounded")
+    assert "vehicle(s) 1" in rejected.detail and "mentions 4, 12" in rejected.detail
+    lenient = SuccessSampler(every=1, grounded=False).sample(episode)
+    assert len(lenient.experiences) == 2
+
+
 @pytest.mark.parametrize("outcome", [EpisodeOutcome.COLLISION, EpisodeOutcome.ERROR])
 def test_sampler_ignores_episodes_that_did_not_run_clean(outcome: EpisodeOutcome) -> None:
     episode = _episode([_step(i, Action.IDLE) for i in range(6)], outcome)

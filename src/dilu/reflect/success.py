@@ -26,6 +26,8 @@ __all__ = ["SuccessSampler"]
 
 # The decoder reads the decision after the last of these; the reasoning is what precedes it.
 _DECISION_LINE = re.compile(r"final\s+(?:decision|answer|action)", re.IGNORECASE)
+# "vehicle 4", "Vehicle 12": how descriptions and reasoning name other vehicles.
+_VEHICLE = re.compile(r"\bvehicle\s+(\d+)\b", re.IGNORECASE)
 
 
 class SuccessSampler(BaseModel):
@@ -37,12 +39,16 @@ class SuccessSampler(BaseModel):
     executed action: decisions that fell back, were re-asked (the first answer
     named no valid action), were replaced by a safety veto, or came from another
     path than the LLM are skipped and reported, because as a few-shot example they
-    would teach a format or a choice the model never made.
+    would teach a format or a choice the model never made. With ``grounded`` (the
+    default), reasoning that names a vehicle ("vehicle 7") the scenario text does
+    not mention is skipped too: a small model sometimes reasons about cars that are
+    not there, and an example like that teaches it to.
 
     Attributes:
         every: a key frame every this many decisions (frame 0 included); ``None`` for none.
         on_change: also take frames where the decision changed.
         max_per_episode: keep at most this many frames, evenly spread; ``None`` for all.
+        grounded: skip reasoning that names a vehicle the scenario does not mention.
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -50,6 +56,7 @@ class SuccessSampler(BaseModel):
     every: int | None = Field(default=5, ge=1)
     on_change: bool = True
     max_per_episode: int | None = Field(default=None, ge=1)
+    grounded: bool = True
 
     @model_validator(mode="after")
     def _some_rule(self) -> SuccessSampler:
@@ -98,7 +105,7 @@ class SuccessSampler(BaseModel):
         by_index = {s.step: s for s in episode.steps}
         for frame in self.key_frames(episode):
             step = by_index[frame]
-            problem = _unusable(step)
+            problem = _unusable(step, self.grounded)
             if problem is not None:
                 result.rejected.append(Rejection(step=frame, reason=problem[0], detail=problem[1]))
                 continue
@@ -106,7 +113,7 @@ class SuccessSampler(BaseModel):
         return result
 
 
-def _unusable(step: StepRecord) -> tuple[str, str] | None:
+def _unusable(step: StepRecord, grounded: bool) -> tuple[str, str] | None:
     decision = step.decision
     if decision.scenario is None:
         return "no-scenario", "the decision carries no scenario text to use as a memory key"
@@ -122,6 +129,16 @@ def _unusable(step: StepRecord) -> tuple[str, str] | None:
     decision_line = list(_DECISION_LINE.finditer(decision.raw_text))
     if not decision_line or not decision.raw_text[: decision_line[-1].start()].strip():
         return "no-reasoning", "the LLM's answer is a bare decision with no reasoning before it"
+    if grounded:
+        seen = {int(m) for m in _VEHICLE.findall(decision.scenario.description)}
+        named = sorted({int(m) for m in _VEHICLE.findall(decision.raw_text)} - seen)
+        if named:
+            listed = ", ".join(str(n) for n in sorted(seen)) or "none"
+            return (
+                "ungrounded",
+                f"the reasoning names vehicle(s) {', '.join(map(str, named))}, which the "
+                f"scenario does not mention (it mentions {listed})",
+            )
     return None
 
 
