@@ -6,9 +6,15 @@ agent would search it, and each `FastPath` rule of the grid is applied. Per rule
 print how often it fires and, when it fires, how often its action is one the
 teacher's safety test passes and how often it is the teacher's own choice.
 
-Run (a few minutes; no model needed):
+The memory is a saved store (``--memory``) or, with ``--teacher-memory-seeds``, every
+frame of teacher episodes on other seeds, in growing prefixes (``--sizes``, in
+episodes): how much experience the strict default rule needs before it fires often.
+
+Run (minutes; no model needed):
     PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/fast_path_rule.py \
         --memory results/learning/memory --seeds 600-619
+    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/fast_path_rule.py \
+        --teacher-memory-seeds 700-759 --sizes 10 30 60 --seeds 600-619
 """
 
 from __future__ import annotations
@@ -23,8 +29,10 @@ from dilu.config import PROTOCOL_SEEDS
 from dilu.describe.highway import HighwayDescriptor
 from dilu.envs.highway import HighwayEnvironment
 from dilu.fast_path import FastPath
+from dilu.memory.base import MemoryStore
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.reflect.teacher import TeacherDriver
+from dilu.types import Action, Experience, ExperienceKind, Provenance, Scene
 
 sys.path.insert(0, str(Path(__file__).parent))
 from teacher_success import parse_seeds  # noqa: E402
@@ -41,54 +49,41 @@ class Tally:
     actions: dict[str, int] = field(default_factory=dict)
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--memory", type=Path, default=Path("results/learning/memory"))
-    ap.add_argument("--setting", default="lane-4-density-2")
-    ap.add_argument("--seeds", default="600-619", help="0-59 or 1,2,3 (never the protocol's)")
-    ap.add_argument("--max-steps", type=int, default=None)
-    args = ap.parse_args(argv)
-    seeds = parse_seeds(args.seeds)
-    clash = sorted(set(seeds) & set(PROTOCOL_SEEDS))
-    if clash:
-        ap.error(f"seeds {clash} are protocol seeds; pick others (tuning on them is not allowed)")
+def drive(env: HighwayEnvironment, teacher: TeacherDriver, seed: int, max_steps: int | None):
+    """The scenes of one teacher episode, with the teacher's choice in each."""
+    scene = env.reset(seed)
+    frames: list[tuple[Scene, Action]] = []
+    while True:
+        choice = teacher.decide(scene).action
+        frames.append((scene, choice))
+        outcome = env.step(choice)
+        if outcome.done or (max_steps is not None and len(frames) >= max_steps):
+            return frames
+        scene = outcome.scene
 
-    started = time.perf_counter()
-    memory = FaissMemoryStore.open(args.memory)
-    teacher = TeacherDriver()
+
+def tally(
+    memory: MemoryStore, scenes: list[tuple[Scene, Action]], teacher: TeacherDriver
+) -> dict[tuple[float, int], Tally]:
     descriptor = HighwayDescriptor()
-    env = HighwayEnvironment(args.setting)
     rules = {(s, a): FastPath(min_score=s, min_agree=a) for s in SCORES for a in AGREES}
     tallies = {key: Tally() for key in rules}
-    scenes = 0
-    for seed in seeds:
-        scene = env.reset(seed)
-        steps = 0
-        while True:
-            text = descriptor.describe(scene)
-            recalled = memory.search(text.key, max(AGREES), scene=scene)
-            choice = teacher.decide(scene).action
-            scenes += 1
-            for key, rule in rules.items():
-                action = rule.choose(recalled, scene.available_actions)
-                if action is None:
-                    continue
-                t = tallies[key]
-                t.fired += 1
-                t.safe += teacher.assess(scene, action).safe
-                t.teacher += action == choice
-                t.actions[action.name] = t.actions.get(action.name, 0) + 1
-            outcome = env.step(choice)
-            steps += 1
-            scene = outcome.scene
-            if outcome.done or (args.max_steps is not None and steps >= args.max_steps):
-                break
-    env.close()
+    for scene, choice in scenes:
+        recalled = memory.search(descriptor.describe(scene).key, max(AGREES), scene=scene)
+        for key, rule in rules.items():
+            action = rule.choose(recalled, scene.available_actions)
+            if action is None:
+                continue
+            t = tallies[key]
+            t.fired += 1
+            t.safe += teacher.assess(scene, action).safe
+            t.teacher += action == choice
+            t.actions[action.name] = t.actions.get(action.name, 0) + 1
+    return tallies
 
-    print(
-        f"{scenes} scenes from {len(seeds)} teacher episodes on {args.setting}, memory "
-        f"{args.memory} ({len(memory)} experiences), {time.perf_counter() - started:.0f} s\n"
-    )
+
+def print_table(title: str, tallies: dict[tuple[float, int], Tally], scenes: int) -> None:
+    print(f"\n{title}\n")
     print("| min_score | min_agree | fires | safe when fired | = teacher when fired | actions |")
     print("|---|---|---|---|---|---|")
     for (s, a), t in tallies.items():
@@ -97,6 +92,61 @@ def main(argv: list[str] | None = None) -> int:
         same = f"{t.teacher / t.fired:.1%}" if t.fired else "-"
         acts = ", ".join(f"{k} {v}" for k, v in sorted(t.actions.items())) or "-"
         print(f"| {s:g} | {a} | {share} ({t.fired}) | {safe} | {same} | {acts} |")
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--memory", type=Path, default=Path("results/learning/memory"))
+    ap.add_argument("--teacher-memory-seeds", default=None, help="build the memory from these")
+    ap.add_argument("--sizes", type=int, nargs="+", default=None, help="memory prefixes (episodes)")
+    ap.add_argument("--setting", default="lane-4-density-2")
+    ap.add_argument("--seeds", default="600-619", help="0-59 or 1,2,3 (never the protocol's)")
+    ap.add_argument("--max-steps", type=int, default=None)
+    args = ap.parse_args(argv)
+    seeds = parse_seeds(args.seeds)
+    memory_seeds = parse_seeds(args.teacher_memory_seeds) if args.teacher_memory_seeds else []
+    clash = sorted(set(seeds + memory_seeds) & set(PROTOCOL_SEEDS))
+    if clash:
+        ap.error(f"seeds {clash} are protocol seeds; pick others (tuning on them is not allowed)")
+    if set(seeds) & set(memory_seeds):
+        ap.error("the memory seeds and the test seeds overlap")
+
+    started = time.perf_counter()
+    teacher = TeacherDriver()
+    env = HighwayEnvironment(args.setting)
+    scenes = [frame for seed in seeds for frame in drive(env, teacher, seed, args.max_steps)]
+    print(f"{len(scenes)} test scenes from {len(seeds)} teacher episodes on {args.setting}")
+    if not memory_seeds:
+        memory = FaissMemoryStore.open(args.memory)
+        title = f"memory {args.memory} ({len(memory)} experiences)"
+        print_table(title, tally(memory, scenes, teacher), len(scenes))
+    else:
+        descriptor = HighwayDescriptor()
+        episodes: list[list[Experience]] = []
+        for seed in memory_seeds:
+            frames = drive(env, teacher, seed, args.max_steps)
+            episodes.append(
+                [
+                    Experience(
+                        id=f"teacher-{seed}-{i:02d}",
+                        key=descriptor.describe(scene).key,
+                        scenario="",
+                        reasoning="",
+                        action=choice,
+                        kind=ExperienceKind.SEED,
+                        scene=scene,
+                        provenance=Provenance(source="teacher", seed=seed, frame=i),
+                    )
+                    for i, (scene, choice) in enumerate(frames)
+                ]
+            )
+        for size in args.sizes or [len(episodes)]:
+            memory = FaissMemoryStore()
+            memory.add([e for episode in episodes[:size] for e in episode])
+            title = f"memory: every frame of {size} teacher episodes ({len(memory)} experiences)"
+            print_table(title, tally(memory, scenes, teacher), len(scenes))
+    env.close()
+    print(f"\n{time.perf_counter() - started:.0f} s")
     return 0
 
 
