@@ -39,6 +39,7 @@ from dilu.types import (
     Experience,
     ExperienceKind,
     GenerationSettings,
+    Provenance,
     ScenarioText,
     StepRecord,
 )
@@ -704,3 +705,47 @@ def test_cli_bad_arguments(
     assert main(args) == 2
     assert message in capsys.readouterr().err
     assert not (tmp_path / "memory").exists(), "a refused run must not create the store"
+
+
+def test_a_same_key_memory_is_logged_as_a_replacement_not_growth(tmp_path: Path) -> None:
+    from dilu.learning import LearningReport, _store
+    from dilu.memory.embedders import HashingEmbedder
+
+    memory = FaissMemoryStore(embedder=HashingEmbedder(), path=tmp_path / "memory", dedupe=True)
+    scene = TinyEnvironment().reset(0)
+
+    def exp(i: int, key: str) -> Experience:
+        return Experience(
+            id=f"e{i}",
+            key=key,
+            scenario="s",
+            reasoning=f"r{i}\nFinal decision: 1",
+            action=Action.IDLE,
+            kind=ExperienceKind.SUCCESS,
+            scene=scene,
+            provenance=Provenance(source="episode", frame=i),
+        )
+
+    first = _store(memory, [exp(0, "same"), exp(1, "other")])
+    again = _store(memory, [exp(2, "same")])
+    assert [a.replaced for a in first] == [False, False]
+    (replacement,) = again
+    assert replacement.replaced and replacement.id == "e0"
+    assert len(memory) == 2
+    common: dict[str, Any] = {
+        "episode_id": "ep",
+        "setting": "tiny",
+        "mode": "live",
+        "outcome": EpisodeOutcome.COMPLETED,
+        "success_steps": 1,
+        "decisions": 1,
+    }
+    report = LearningReport(
+        mode="live",
+        episodes=[
+            LearningEpisode(seed=1, added=first, **common),
+            LearningEpisode(seed=2, added=again, **common),
+        ],
+    )
+    assert report.added_by_kind() == {"success": 2}
+    assert report.replaced_by_kind() == {"success": 1}

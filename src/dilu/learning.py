@@ -83,6 +83,8 @@ class AddedMemory(BaseModel):
         kind: success or correction.
         frame: the decision it was taken from.
         action: the action it recommends.
+        replaced: it took the place of a stored experience with the same key (the
+            store's ``dedupe``), so the memory did not grow.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -91,6 +93,7 @@ class AddedMemory(BaseModel):
     kind: ExperienceKind
     frame: int | None
     action: Action
+    replaced: bool = False
 
 
 class LearningEpisode(BaseModel):
@@ -152,8 +155,13 @@ class LearningReport(BaseModel):
     resumed: list[int] = Field(default_factory=list)
 
     def added_by_kind(self) -> dict[str, int]:
-        """How many memories of each kind the run stored."""
-        counts = Counter(a.kind.value for e in self.episodes for a in e.added)
+        """How many new memories of each kind the run stored (same-key replacements not counted)."""
+        counts = Counter(a.kind.value for e in self.episodes for a in e.added if not a.replaced)
+        return dict(counts)
+
+    def replaced_by_kind(self) -> dict[str, int]:
+        """How many stored memories of each kind were replaced by one with the same key."""
+        counts = Counter(a.kind.value for e in self.episodes for a in e.added if a.replaced)
         return dict(counts)
 
     def rejected_by_reason(self) -> dict[str, int]:
@@ -377,7 +385,11 @@ def _store(target: MemoryStore, experiences: list[Experience]) -> list[AddedMemo
     target.save()
     return [
         AddedMemory(
-            id=returned.get(e.id, e.id), kind=e.kind, frame=e.provenance.frame, action=e.action
+            id=returned.get(e.id, e.id),
+            kind=e.kind,
+            frame=e.provenance.frame,
+            action=e.action,
+            replaced=returned.get(e.id, e.id) != e.id,
         )
         for e in experiences
     ]

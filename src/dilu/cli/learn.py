@@ -279,7 +279,13 @@ def run(args: argparse.Namespace) -> int:
     limit = args.max_steps or setting.decisions
 
     def on_episode(entry: LearningEpisode) -> None:
-        kinds = ", ".join(f"{a.kind.value}@{a.frame}" for a in entry.added) or "nothing"
+        kinds = (
+            ", ".join(
+                f"{a.kind.value}@{a.frame}" + (" (replaced same key)" if a.replaced else "")
+                for a in entry.added
+            )
+            or "nothing"
+        )
         print(
             f"seed {entry.seed}: {entry.outcome.value}, success steps "
             f"{entry.success_steps}/{limit}; added {kinds}; rejected {len(entry.rejected)}; "
@@ -326,6 +332,7 @@ def run(args: argparse.Namespace) -> int:
         "completed": sum(e.outcome.value == "completed" for e in report.episodes),
         "success_steps": steps,
         "added_by_kind": report.added_by_kind(),
+        "replaced_by_kind": report.replaced_by_kind(),
         "rejected_by_reason": report.rejected_by_reason(),
         "memory_size": report.episodes[-1].memory_size if report.episodes else len(memory),
     }
