@@ -113,6 +113,16 @@ def _num(value: float, digits: int) -> str:
     return f"{round(value, digits) + 0.0:.{digits}f}"
 
 
+def _target_level(scene: Scene) -> str | None:
+    """``"level 5 of 9 (18.5 m/s)"``, or ``None`` when the scene has no speed levels."""
+    level = scene.ego_speed_level
+    if not scene.speed_levels or level is None or not 0 <= level < len(scene.speed_levels):
+        return None
+    return (
+        f"level {level + 1} of {len(scene.speed_levels)} ({_num(scene.speed_levels[level], 1)} m/s)"
+    )
+
+
 def _drift(v: VehicleState) -> str | None:
     if v.heading <= -_DRIFT_HEADING:
         return "left"
@@ -210,12 +220,9 @@ class HighwayDescriptor(Descriptor):
         ego_line = (
             f"You: lane {ego.lane}, {_num(ego.speed, 1)} m/s, acc {_num(ego.acceleration, 1)}"
         )
-        level = scene.ego_speed_level
-        if scene.speed_levels and level is not None and 0 <= level < len(scene.speed_levels):
-            ego_line += (
-                f", target level {level + 1} of {len(scene.speed_levels)} "
-                f"({_num(scene.speed_levels[level], 1)} m/s)"
-            )
+        target = _target_level(scene)
+        if target is not None:
+            ego_line += f", target {target}"
         drift = _drift(ego)
         if drift is not None:
             ego_line += f", moving {drift}"
@@ -262,12 +269,9 @@ class HighwayDescriptor(Descriptor):
             f"acceleration {_num(ego.acceleration, 1)} m/s², "
             f"position {_num(ego.x, 0)} m along the road."
         )
-        level = scene.ego_speed_level
-        if scene.speed_levels and level is not None and 0 <= level < len(scene.speed_levels):
-            ego_line += (
-                f" Your target speed is level {level + 1} of {len(scene.speed_levels)} "
-                f"({_num(scene.speed_levels[level], 1)} m/s)."
-            )
+        target = _target_level(scene)
+        if target is not None:
+            ego_line += f" Your target speed is {target}."
         drift = _drift(ego)
         if drift is not None:
             ego_line += f" You are moving towards the {drift}."
