@@ -108,6 +108,7 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=30)
     ap.add_argument("--few-shot", type=int, default=3)
     ap.add_argument("--max-tokens", type=int, default=None, help="default: the client's")
+    ap.add_argument("--model", default=None, help="GGUF path or packaged model name")
     ap.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: all)")
     ap.add_argument("--replay", type=int, default=20, help="prompts replayed per cache variant")
     ap.add_argument(
@@ -127,7 +128,7 @@ def main(argv=None):
     memory = FaissMemoryStore(embedder=embedder)
     memory.add(experiences)
     embedder.seconds.clear()
-    kwargs = {"n_threads": args.threads, "preload": True}
+    kwargs = {"model": args.model, "n_threads": args.threads, "preload": True}
     if args.max_tokens:
         kwargs["max_tokens"] = args.max_tokens
     embedded = LlamaCppClient(**kwargs)
@@ -234,9 +235,9 @@ def main(argv=None):
         stable_prompts.append(stable_builder.build(text, agent.examples(recalled)))
     one = GenerationSettings(max_tokens=1)
     clients = {
-        "reuse": LlamaCppClient(n_threads=args.threads),
-        "no_reuse": LlamaCppClient(n_threads=args.threads, reuse_prompt=False),
-        "stable_order": LlamaCppClient(n_threads=args.threads),
+        "reuse": LlamaCppClient(args.model, n_threads=args.threads),
+        "no_reuse": LlamaCppClient(args.model, n_threads=args.threads, reuse_prompt=False),
+        "stable_order": LlamaCppClient(args.model, n_threads=args.threads),
     }
     for i, (msgs, stable) in enumerate(zip(prompts, stable_prompts, strict=True)):
         for name, client in clients.items():
