@@ -27,7 +27,6 @@ from pathlib import Path
 
 from dilu.config import PROTOCOL_SEEDS
 from dilu.describe.highway import HighwayDescriptor
-from dilu.envs.highway import HighwayEnvironment
 from dilu.fast_path import FastPath
 from dilu.memory.base import MemoryStore
 from dilu.memory.faiss_store import FaissMemoryStore
@@ -35,6 +34,7 @@ from dilu.reflect.teacher import TeacherDriver
 from dilu.types import Action, Experience, ExperienceKind, Provenance, Scene
 
 sys.path.insert(0, str(Path(__file__).parent))
+from model_choice import teacher_scenes  # noqa: E402
 from teacher_success import parse_seeds  # noqa: E402
 
 SCORES = (0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
@@ -47,19 +47,6 @@ class Tally:
     safe: int = 0
     teacher: int = 0
     actions: dict[str, int] = field(default_factory=dict)
-
-
-def drive(env: HighwayEnvironment, teacher: TeacherDriver, seed: int, max_steps: int | None):
-    """The scenes of one teacher episode, with the teacher's choice in each."""
-    scene = env.reset(seed)
-    frames: list[tuple[Scene, Action]] = []
-    while True:
-        choice = teacher.decide(scene).action
-        frames.append((scene, choice))
-        outcome = env.step(choice)
-        if outcome.done or (max_steps is not None and len(frames) >= max_steps):
-            return frames
-        scene = outcome.scene
 
 
 def tally(
@@ -113,8 +100,12 @@ def main(argv: list[str] | None = None) -> int:
 
     started = time.perf_counter()
     teacher = TeacherDriver()
-    env = HighwayEnvironment(args.setting)
-    scenes = [frame for seed in seeds for frame in drive(env, teacher, seed, args.max_steps)]
+
+    def frames(seed_list: list[int]) -> list[tuple[int, Scene, Action]]:
+        found = teacher_scenes(seed_list, 1, setting=args.setting, per_episode=args.max_steps)
+        return [(seed, scene, decision.action) for seed, _, scene, decision in found]
+
+    scenes = [(scene, choice) for _, scene, choice in frames(seeds)]
     print(f"{len(scenes)} test scenes from {len(seeds)} teacher episodes on {args.setting}")
     if not memory_seeds:
         memory = FaissMemoryStore.open(args.memory)
@@ -122,30 +113,27 @@ def main(argv: list[str] | None = None) -> int:
         print_table(title, tally(memory, scenes, teacher), len(scenes))
     else:
         descriptor = HighwayDescriptor()
-        episodes: list[list[Experience]] = []
-        for seed in memory_seeds:
-            frames = drive(env, teacher, seed, args.max_steps)
-            episodes.append(
-                [
-                    Experience(
-                        id=f"teacher-{seed}-{i:02d}",
-                        key=descriptor.describe(scene).key,
-                        scenario="",
-                        reasoning="",
-                        action=choice,
-                        kind=ExperienceKind.SEED,
-                        scene=scene,
-                        provenance=Provenance(source="teacher", seed=seed, frame=i),
-                    )
-                    for i, (scene, choice) in enumerate(frames)
-                ]
+        by_seed: dict[int, list[Experience]] = {}
+        for seed, scene, choice in frames(memory_seeds):
+            episode = by_seed.setdefault(seed, [])
+            episode.append(
+                Experience(
+                    id=f"teacher-{seed}-{len(episode):02d}",
+                    key=descriptor.describe(scene).key,
+                    scenario="",
+                    reasoning="",
+                    action=choice,
+                    kind=ExperienceKind.SEED,
+                    scene=scene,
+                    provenance=Provenance(source="teacher", seed=seed, frame=len(episode)),
+                )
             )
+        episodes = [by_seed[seed] for seed in memory_seeds if seed in by_seed]
         for size in args.sizes or [len(episodes)]:
             memory = FaissMemoryStore()
             memory.add([e for episode in episodes[:size] for e in episode])
             title = f"memory: every frame of {size} teacher episodes ({len(memory)} experiences)"
             print_table(title, tally(memory, scenes, teacher), len(scenes))
-    env.close()
     print(f"\n{time.perf_counter() - started:.0f} s")
     return 0
 

@@ -37,27 +37,40 @@ from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.llm.models import PACKAGED_MODELS
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.reflect.teacher import TeacherDriver
-from dilu.types import Action, DecodeStatus, Experience, ExperienceKind, Provenance, Scene
+from dilu.types import (
+    Action,
+    Decision,
+    DecodeStatus,
+    Experience,
+    ExperienceKind,
+    Provenance,
+    Scene,
+)
 
 SETTING = "lane-4-density-2"
 MEMORY_SEEDS = tuple(range(100, 106))
 SCENE_SEEDS = tuple(range(200, 240))
 
 
-def teacher_scenes(seeds, every, limit):
-    """Scenes the teacher meets, every ``every``-th decision, until ``limit`` are kept."""
-    env = HighwayEnvironment(SETTING)
+def teacher_scenes(seeds, every, limit=None, *, setting=SETTING, per_episode=None):
+    """The teacher's frames: ``(seed, step, scene, decision)`` for every ``every``-th decision.
+
+    The teacher drives ``setting`` on each seed; at most ``per_episode`` decisions per
+    episode and ``limit`` frames in all (``None``: no bound).
+    """
+    env = HighwayEnvironment(setting)
     teacher = TeacherDriver()
-    kept: list[tuple[int, int, Scene]] = []
+    kept: list[tuple[int, int, Scene, Decision]] = []
     try:
         for seed in seeds:
             scene = env.reset(seed)
-            for step in range(env.max_decisions or 30):
+            for step in range(per_episode or env.max_decisions or 30):
+                decision = teacher.decide(scene)
                 if step % every == 0:
-                    kept.append((seed, step, scene))
-                    if len(kept) >= limit:
+                    kept.append((seed, step, scene, decision))
+                    if limit is not None and len(kept) >= limit:
                         return kept
-                outcome = env.step(teacher.decide(scene).action)
+                outcome = env.step(decision.action)
                 if outcome.done:
                     break
                 scene = outcome.scene
@@ -71,10 +84,8 @@ def teacher_experiences(every, cache=None):
     if cache is not None and cache.exists():
         return [Experience.model_validate_json(line) for line in cache.read_text().splitlines()]
     descriptor = HighwayDescriptor()
-    teacher = TeacherDriver()
     experiences = []
-    for seed, step, scene in teacher_scenes(MEMORY_SEEDS, every, 10_000):
-        decision = teacher.decide(scene)
+    for seed, step, scene, decision in teacher_scenes(MEMORY_SEEDS, every, 10_000):
         text = descriptor.describe(scene)
         experiences.append(
             Experience(
@@ -122,13 +133,13 @@ def summarise(name, rows):
 
 def baseline_rows(scenes, teacher, action):
     rows = []
-    for _, _, scene in scenes:
+    for _, _, scene, teacher_decision in scenes:
         chosen = action if action in scene.available_actions else Action.IDLE
         rows.append(
             {
                 "status": "parsed",
                 "action": int(chosen),
-                "teacher": int(teacher.decide(scene).action),
+                "teacher": int(teacher_decision.action),
                 "safe": teacher.assess(scene, chosen).safe,
             }
         )
@@ -168,7 +179,7 @@ def main(argv=None):
         )
         agent = DriverAgent(llm, memory, few_shot=args.few_shot)
         rows = []
-        for i, (seed, step, scene) in enumerate(scenes):
+        for i, (seed, step, scene, teacher_decision) in enumerate(scenes):
             d = agent.decide(scene)
             rows.append(
                 {
@@ -176,7 +187,7 @@ def main(argv=None):
                     "step": step,
                     "status": d.status.value,
                     "action": int(d.action),
-                    "teacher": int(teacher.decide(scene).action),
+                    "teacher": int(teacher_decision.action),
                     "safe": teacher.assess(scene, d.action).safe,
                     "latency_s": d.latency_s,
                     "prompt_tokens": d.prompt_tokens,

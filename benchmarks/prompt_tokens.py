@@ -19,13 +19,12 @@ from pathlib import Path
 
 from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS
-from dilu.envs.highway import HighwayEnvironment
 from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.prompt import prompt_options
-from dilu.reflect.teacher import TeacherDriver
 
 sys.path.insert(0, str(Path(__file__).parent))
+from model_choice import teacher_scenes  # noqa: E402
 from teacher_success import parse_seeds  # noqa: E402
 
 
@@ -42,27 +41,18 @@ def main(argv: list[str] | None = None) -> int:
 
     llm = LlamaCppClient(n_threads=1)
     memory = FaissMemoryStore.open(args.memory)
-    teacher = TeacherDriver()
-    env = HighwayEnvironment("lane-4-density-2")
     agents = {
         style: DriverAgent(llm, memory, few_shot=args.few_shot, **prompt_options(style))
         for style in ("full", "compact")
     }
     counts: dict[str, list[list[int]]] = {style: [] for style in agents}
-    for seed in seeds:
-        scene = env.reset(seed)
-        for _ in range(args.steps):
-            for style, agent in agents.items():
-                text = agent.descriptor.describe(scene)
-                recalled = agent.recall(scene, text.key)
-                messages = agent.prompt_builder.build(text, agent.examples(recalled))
-                per_message = [llm.count_tokens([m]) for m in messages]
-                counts[style].append([*per_message, llm.count_tokens(messages)])
-            outcome = env.step(teacher.decide(scene).action)
-            if outcome.done:
-                break
-            scene = outcome.scene
-    env.close()
+    for _, _, scene, _ in teacher_scenes(seeds, 1, per_episode=args.steps):
+        for style, agent in agents.items():
+            text = agent.descriptor.describe(scene)
+            recalled = agent.recall(scene, text.key)
+            messages = agent.prompt_builder.build(text, agent.examples(recalled))
+            per_message = [llm.count_tokens([m]) for m in messages]
+            counts[style].append([*per_message, llm.count_tokens(messages)])
     llm.close()
 
     print(f"{len(counts['full'])} scenes, memory {args.memory} ({len(memory)} experiences)\n")
