@@ -1,7 +1,8 @@
 """Count the stored experiences whose reasoning names vehicles their scenario does not have.
 
 The check is the one `SuccessSampler(grounded=True)` applies before storing a success
-memory; this script applies it to a store written earlier, per experience kind.
+memory (`dilu.reflect.success.absent_vehicles`); this script applies it to a store written
+earlier, per experience kind.
 
     PYTHONPATH=src .venv/bin/python benchmarks/memory_grounding.py results/learning/memory
 """
@@ -9,14 +10,12 @@ memory; this script applies it to a store written earlier, per experience kind.
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 from collections import Counter
 from pathlib import Path
 
 from dilu.memory.faiss_store import FaissMemoryStore
-
-VEHICLE = re.compile(r"\bvehicle\s+(\d+)\b", re.IGNORECASE)
+from dilu.reflect.success import absent_vehicles
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -29,9 +28,7 @@ def main(argv: list[str] | None = None) -> int:
     for exp in store:
         kind = exp.kind.value
         total[kind] += 1
-        seen = {int(n) for n in VEHICLE.findall(exp.scenario)}
-        named = {int(n) for n in VEHICLE.findall(exp.reasoning)}
-        if named - seen:
+        if absent_vehicles(exp.reasoning, exp.scenario):
             ungrounded[kind] += 1
     print(f"{args.memory}: {len(store)} experiences\n")
     print("| kind | experiences | reasoning names an absent vehicle |\n|---|---|---|")

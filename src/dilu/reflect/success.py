@@ -22,7 +22,7 @@ from dilu.types import (
     StepRecord,
 )
 
-__all__ = ["SuccessSampler"]
+__all__ = ["SuccessSampler", "absent_vehicles"]
 
 # The decoder reads the decision after the last of these; the reasoning is what precedes it.
 _DECISION_LINE = re.compile(r"final\s+(?:decision|answer|action)", re.IGNORECASE)
@@ -130,16 +130,22 @@ def _unusable(step: StepRecord, grounded: bool) -> tuple[str, str] | None:
     if not decision_line or not decision.raw_text[: decision_line[-1].start()].strip():
         return "no-reasoning", "the LLM's answer is a bare decision with no reasoning before it"
     if grounded:
-        seen = {int(m) for m in _VEHICLE.findall(decision.scenario.description)}
-        named = sorted({int(m) for m in _VEHICLE.findall(decision.raw_text)} - seen)
+        named = absent_vehicles(decision.raw_text, decision.scenario.description)
         if named:
-            listed = ", ".join(str(n) for n in sorted(seen)) or "none"
+            seen = sorted({int(m) for m in _VEHICLE.findall(decision.scenario.description)})
+            listed = ", ".join(str(n) for n in seen) or "none"
             return (
                 "ungrounded",
                 f"the reasoning names vehicle(s) {', '.join(map(str, named))}, which the "
                 f"scenario does not mention (it mentions {listed})",
             )
     return None
+
+
+def absent_vehicles(reasoning: str, scenario: str) -> list[int]:
+    """The vehicle ids ``reasoning`` names ("vehicle 7") that ``scenario`` does not, sorted."""
+    seen = {int(m) for m in _VEHICLE.findall(scenario)}
+    return sorted({int(m) for m in _VEHICLE.findall(reasoning)} - seen)
 
 
 def _success_experience(episode: EpisodeResult, step: StepRecord, model: str | None) -> Experience:
