@@ -383,16 +383,19 @@ def _store(target: MemoryStore, experiences: list[Experience]) -> list[AddedMemo
     fresh = [e for e in experiences if target.get(e.id) is None]
     returned = dict(zip((e.id for e in fresh), target.add(fresh), strict=True)) if fresh else {}
     target.save()
-    return [
-        AddedMemory(
-            id=returned.get(e.id, e.id),
-            kind=e.kind,
-            frame=e.provenance.frame,
-            action=e.action,
-            replaced=returned.get(e.id, e.id) != e.id,
+    added = []
+    for e in experiences:
+        stored_id = returned.get(e.id, e.id)
+        added.append(
+            AddedMemory(
+                id=stored_id,
+                kind=e.kind,
+                frame=e.provenance.frame,
+                action=e.action,
+                replaced=stored_id != e.id,
+            )
         )
-        for e in experiences
-    ]
+    return added
 
 
 def _record_size(entry: LearningEpisode, target: MemoryStore) -> None:

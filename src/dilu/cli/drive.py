@@ -58,7 +58,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument(
         "--compact",
-        action="store_true",
+        dest="description",
+        action="store_const",
+        const="compact",
+        default="full",
         help="describe scenes in short lines and actions on one line: fewer prompt tokens, "
         "faster decisions (docs/embedded-llm.md)",
     )
@@ -88,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
         memory,
         few_shot=args.few_shot,
         **prompt_options(
-            "compact" if args.compact else "full",
+            args.description,
             risk_facts=args.risk_facts,
             intention=args.intention,
         ),
@@ -105,7 +108,7 @@ def run(args: argparse.Namespace) -> int:
         "memory_size": len(memory) if memory is not None else 0,
         "intention": args.intention,
         "risk_facts": args.risk_facts,
-        "description": "compact" if args.compact else "full",
+        "description": args.description,
         "llm": llm_description(args),
         "python": platform.python_version(),
         "versions": package_versions(),

@@ -108,7 +108,10 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--no-success", action="store_true", help="keep no success memories")
     p.add_argument(
         "--compact",
-        action="store_true",
+        dest="description",
+        action="store_const",
+        const="compact",
+        default="full",
         help="describe scenes in short lines (as dilu drive --compact); stored experiences "
         "keep the text the agent read",
     )
@@ -249,7 +252,7 @@ def run(args: argparse.Namespace) -> int:
         memory,
         reflector=build_reflector(args, llm),
         few_shot=args.few_shot,
-        **prompt_options("compact" if args.compact else "full"),
+        **prompt_options(args.description),
     )
     config: dict[str, Any] = {
         "command": "learn",
@@ -260,7 +263,7 @@ def run(args: argparse.Namespace) -> int:
         **stores,
         "memory_size_at_start": len(memory),
         "few_shot": args.few_shot,
-        "description": "compact" if args.compact else "full",
+        "description": args.description,
         "reflector": args.reflector,
         "lookback": args.lookback,
         "teacher_check": args.teacher_check,

@@ -54,6 +54,12 @@ _KEY_NAME: dict[Slot, str] = {
 }
 
 _COMPACT_NAME: dict[Slot, str] = {slot: name.capitalize() for slot, name in _KEY_NAME.items()}
+# The ego's lane, then each side: its name when it has no lane, and its two slots.
+_COMPACT_SIDES: tuple[tuple[str, Slot, Slot], ...] = (
+    ("", "ahead", "behind"),
+    ("Left", "left_ahead", "left_behind"),
+    ("Right", "right_ahead", "right_behind"),
+)
 
 
 def _ordinal(n: int) -> str:
@@ -228,11 +234,9 @@ class HighwayDescriptor(Descriptor):
             ego_line += f", moving {drift}"
         lines = [f"Road: {road}.", ego_line + "."]
         reach = _num(self.perception_distance, 0)
-        for side in ("", "left_", "right_"):
-            ahead: Slot = f"{side}ahead"  # type: ignore[assignment]
-            behind: Slot = f"{side}behind"  # type: ignore[assignment]
+        for side, ahead, behind in _COMPACT_SIDES:
             if slot_lane(scene, ahead) is None:
-                lines.append(f"{side[:-1].capitalize()}: no lane.")
+                lines.append(f"{side}: no lane.")
                 continue
             for slot in (ahead, behind):
                 said = self._compact_slot(neighbours[slot], reach)
