@@ -236,6 +236,19 @@ def test_options_left_off_keep_old_fingerprints() -> None:
     assert spec.info().fingerprint == fingerprint(data)
 
 
+def test_embedded_prompt_cache_option_is_fingerprinted_only_when_set() -> None:
+    from dilu.eval.report import fingerprint
+
+    plain = AgentSpec(name="a", kind="dilu", memory="seed", llm=EmbeddedLLMSpec(n_threads=1))
+    data = plain.model_dump(mode="json")
+    del data["fast_path"], data["safety"], data["description"], data["llm"]["prompt_cache_mib"]
+    assert plain.info().fingerprint == fingerprint(data)
+    live_only = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, prompt_cache_mib=0)})
+    assert live_only.info().fingerprint != plain.info().fingerprint
+    with pytest.raises(ValueError, match="prompt_cache_mib"):
+        EmbeddedLLMSpec(prompt_cache_mib=-1)
+
+
 def test_compact_description_reaches_the_agent() -> None:
     spec = AgentSpec(
         name="a",

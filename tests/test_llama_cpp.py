@@ -163,6 +163,8 @@ def test_missing_llama_cpp_names_the_extra(tmp_path: Path, monkeypatch: pytest.M
         ({"n_threads": 0}, "n_threads"),
         ({"temperature": -1.0}, "temperature"),
         ({"repeat_penalty": 0.0}, "repeat_penalty"),
+        ({"prompt_cache_mib": -1.0}, "prompt_cache_mib"),
+        ({"prompt_cache_mib": float("nan")}, "prompt_cache_mib"),
     ],
 )
 def test_bad_settings_are_refused(tmp_path: Path, kwargs: dict[str, float], message: str) -> None:
@@ -261,6 +263,101 @@ def test_shared_prefix_is_reused_and_can_be_switched_off(client: LlamaCppClient)
         assert again.cached_prompt_tokens == 0
     finally:
         fresh.close()
+
+
+def _shots(topic: str) -> list[Message]:
+    """A system message and one long few-shot pair about ``topic`` (over 64 tokens)."""
+    return [
+        Message(role="system", content=SYSTEM),
+        Message(role="user", content=f"Example question about {topic}. " * 12),
+        Message(role="assistant", content=f"An example answer about {topic}."),
+    ]
+
+
+@needs_model
+def test_an_earlier_prompt_state_is_restored_and_answers_do_not_change() -> None:
+    stored = LlamaCppClient(SMOLLM2, n_ctx=1024, max_tokens=12, n_threads=THREADS)
+    plain = LlamaCppClient(
+        SMOLLM2, n_ctx=1024, max_tokens=12, n_threads=THREADS, reuse_prompt=False
+    )
+    try:
+        a, b = _shots("lanes"), _shots("weather")
+        questions = [
+            [*a, Message(role="user", content="Which lane is fastest?")],
+            [*b, Message(role="user", content="Is it raining?")],
+            # Shares the lanes example with the first request, not with the previous one.
+            [*a, Message(role="user", content="Which lane is slowest?")],
+        ]
+        answers = [stored.complete(q) for q in questions]
+        assert [c.text for c in answers] == [plain.complete(q).text for q in questions]
+        shared = stored.count_tokens(a)
+        assert answers[2].cached_prompt_tokens is not None
+        assert answers[2].cached_prompt_tokens >= shared - 8
+        info = stored.prompt_cache_info
+        assert info.saved == 2 and info.restored == 1
+        assert info.states == 2 and 0 < info.bytes <= info.budget_bytes
+    finally:
+        stored.close()
+        plain.close()
+
+
+@needs_model
+def test_any_saved_state_can_be_restored_not_only_the_oldest() -> None:
+    stored = LlamaCppClient(SMOLLM2, n_ctx=1024, max_tokens=4, n_threads=THREADS)
+    try:
+        topics = ["lanes", "weather", "trucks"]
+        for topic in topics:
+            stored.complete([*_shots(topic), Message(role="user", content="Go on.")])
+        # The middle state and then the newest: neither is the first in the store.
+        for topic in ("weather", "trucks", "weather"):
+            again = stored.complete([*_shots(topic), Message(role="user", content="And?")])
+            assert again.cached_prompt_tokens is not None
+            assert again.cached_prompt_tokens >= stored.count_tokens(_shots(topic)) - 8
+        info = stored.prompt_cache_info
+        assert info.saved == 3 and info.restored == 3 and info.states == 3
+    finally:
+        stored.close()
+
+
+@needs_model
+def test_prompt_cache_budget_bounds_the_saved_states() -> None:
+    live_only = LlamaCppClient(
+        SMOLLM2, n_ctx=1024, max_tokens=4, n_threads=THREADS, prompt_cache_mib=0
+    )
+    try:
+        a, b = _shots("lanes"), _shots("weather")
+        live_only.complete([*a, Message(role="user", content="Which lane?")])
+        live_only.complete([*b, Message(role="user", content="Rain?")])
+        third = live_only.complete([*a, Message(role="user", content="Which lane now?")])
+        info = live_only.prompt_cache_info
+        assert info.states == 0 and info.saved == 0 and info.restored == 0
+        # Only the system message is shared with the live cache of the second request.
+        assert third.cached_prompt_tokens is not None
+        assert third.cached_prompt_tokens < live_only.count_tokens(a) - 8
+
+        one_state = live_only.prompt_cache_info  # sized from a real state below
+        probe = LlamaCppClient(SMOLLM2, n_ctx=1024, max_tokens=4, n_threads=THREADS)
+        probe.complete([*a, Message(role="user", content="Which lane?")])
+        size = probe.prompt_cache_info.bytes
+        probe.close()
+        small = LlamaCppClient(
+            SMOLLM2,
+            n_ctx=1024,
+            max_tokens=4,
+            n_threads=THREADS,
+            prompt_cache_mib=1.5 * size / 2**20,
+        )
+        small.complete([*a, Message(role="user", content="Which lane?")])
+        small.complete([*b, Message(role="user", content="Rain?")])
+        small.complete([*a, Message(role="user", content="Which lane now?")])
+        info = small.prompt_cache_info
+        small.close()
+        assert one_state.budget_bytes == 0
+        # The third request processed the lanes example again (its state was evicted).
+        assert info.saved == 3 and info.states == 1 and info.restored == 0
+        assert info.bytes <= info.budget_bytes
+    finally:
+        live_only.close()
 
 
 @needs_model

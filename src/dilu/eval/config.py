@@ -74,6 +74,8 @@ class EmbeddedLLMSpec(_Spec):
         temperature: sampling temperature.
         max_tokens: most tokens per answer; ``None`` is the client's default.
         n_threads: CPU threads for the model; ``None`` is all cores.
+        prompt_cache_mib: RAM for earlier prompts' KV states (`LlamaCppClient`);
+            ``None`` is the client's default, ``0`` keeps only the live cache.
     """
 
     kind: Literal["embedded"] = "embedded"
@@ -81,6 +83,7 @@ class EmbeddedLLMSpec(_Spec):
     temperature: float = Field(0.0, ge=0)
     max_tokens: int | None = Field(None, ge=1)
     n_threads: int | None = Field(None, ge=1)
+    prompt_cache_mib: float | None = Field(None, ge=0)
 
     def build(self) -> LLMClient:
         """Load the model."""
@@ -89,6 +92,8 @@ class EmbeddedLLMSpec(_Spec):
         kwargs: dict[str, Any] = {"temperature": self.temperature, "n_threads": self.n_threads}
         if self.max_tokens is not None:
             kwargs["max_tokens"] = self.max_tokens
+        if self.prompt_cache_mib is not None:
+            kwargs["prompt_cache_mib"] = self.prompt_cache_mib
         return LlamaCppClient(self.model_path, **kwargs)
 
     def label(self) -> str:
@@ -322,6 +327,9 @@ class AgentSpec(_Spec):
                 del data[option]
         if data["description"] == "full":
             del data["description"]
+        llm = data.get("llm")
+        if isinstance(llm, dict) and llm.get("prompt_cache_mib", 0) is None:
+            del llm["prompt_cache_mib"]
         return data
 
     def check(self) -> None:

@@ -7,9 +7,11 @@ request is reused from the KV cache instead of being processed again.
 
 from __future__ import annotations
 
+import ctypes
 import importlib.util
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -17,6 +19,8 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from dilu.errors import (
     ConfigError,
@@ -30,7 +34,7 @@ from dilu.llm.grammar import choice_grammar
 from dilu.llm.models import resolve_model_path
 from dilu.types import Completion, GenerationSettings, Message
 
-__all__ = ["PLAIN_TEMPLATE_STOP", "LlamaCppClient", "choice_grammar"]
+__all__ = ["PLAIN_TEMPLATE_STOP", "LlamaCppClient", "PromptCacheInfo", "choice_grammar"]
 
 logger = logging.getLogger(__name__)
 
@@ -45,6 +49,83 @@ class _Rendered:
 
 
 _Formatter = Callable[[list[dict[str, str]]], _Rendered]
+
+_RESTORE_MIN_GAIN = 16
+"""A saved state is restored only when it shares this many more prompt tokens than the live
+cache: restoring costs about as much as processing a dozen tokens."""
+
+_SAVE_MIN_EVALUATED = 64
+"""A request's state is saved only when it processed at least this many new prompt tokens
+(a re-ask that adds a short reminder to the previous request is not worth a slot)."""
+
+
+@dataclass(frozen=True)
+class PromptCacheInfo:
+    """What `LlamaCppClient`'s store of earlier prompts' KV states holds and did.
+
+    Attributes:
+        states: KV states held now.
+        bytes: their size in bytes.
+        budget_bytes: the most they may take (``prompt_cache_mib``).
+        saved: states saved since the model was loaded.
+        restored: requests that started from a saved state instead of the live cache.
+    """
+
+    states: int
+    bytes: int
+    budget_bytes: int
+    saved: int
+    restored: int
+
+
+@dataclass(eq=False)  # compared by identity: the store finds states by object
+class _SavedState:
+    tokens: np.ndarray  # int32: the tokens whose KV the state holds
+    data: bytes
+
+
+class _StateStore:
+    """Earlier requests' KV states, least recently used first, within a byte budget."""
+
+    def __init__(self, budget_bytes: int) -> None:
+        self.budget_bytes = budget_bytes
+        self.states: list[_SavedState] = []
+        self.saved = 0
+        self.restored = 0
+
+    @property
+    def bytes(self) -> int:
+        return sum(len(s.data) for s in self.states)
+
+    def best(self, tokens: np.ndarray) -> tuple[_SavedState | None, int]:
+        """The state sharing the longest prefix with ``tokens``, and that prefix's length."""
+        best: _SavedState | None = None
+        length = 0
+        for state in self.states:
+            n = _shared_prefix(state.tokens, tokens)
+            if n > length:
+                best, length = state, n
+        return best, length
+
+    def touch(self, state: _SavedState) -> None:
+        self.states.remove(state)
+        self.states.append(state)
+
+    def add(self, state: _SavedState) -> None:
+        if len(state.data) > self.budget_bytes:
+            return
+        # A state whose tokens the new one extends holds nothing the new one lacks.
+        self.states = [
+            s for s in self.states if _shared_prefix(s.tokens, state.tokens) < len(s.tokens)
+        ]
+        self.states.append(state)
+        self.saved += 1
+        total = self.bytes
+        while total > self.budget_bytes:
+            total -= len(self.states.pop(0).data)
+
+    def clear(self) -> None:
+        self.states.clear()
 
 
 class LlamaCppClient(LLMClient):
@@ -65,9 +146,13 @@ class LlamaCppClient(LLMClient):
 
     Prompt reuse: llama-cpp-python keeps the KV cache of the last request and processes
     only the tokens after the common prefix, so a system message and few-shot examples
-    that stay the same from one decision to the next are processed once.
-    `Completion.cached_prompt_tokens` says how many were reused and
-    `Completion.prompt_seconds` how long the rest took.
+    that stay the same from one decision to the next are processed once. On top of that
+    the client keeps the KV states of earlier requests in RAM (up to ``prompt_cache_mib``)
+    and starts a request from the one sharing the longest prefix with it when that beats
+    the live cache: few-shot examples recalled two or ten decisions ago, not only in the
+    previous one, are then not processed again. `Completion.cached_prompt_tokens` says
+    how many tokens were reused, `Completion.prompt_seconds` how long the rest took and
+    `prompt_cache_info` what the store holds.
 
     The client is thread-safe (one request at a time).
 
@@ -85,7 +170,13 @@ class LlamaCppClient(LLMClient):
             (the GGUF's template, required), a llama-cpp-python format name such as
             ``"chatml"`` or ``"gemma"``, or a Jinja2 chat template.
         reuse_prompt: keep the previous request's KV cache for prefix reuse; ``False``
-            processes every prompt from scratch (for measuring what reuse saves).
+            processes every prompt from scratch (for measuring what reuse saves) and keeps
+            no saved states either.
+        prompt_cache_mib: RAM (MiB) for the KV states of earlier requests; ``0`` keeps only
+            the live cache of the last request. A state takes about 9 KiB per token with
+            the default model (about 12 MiB for a 3-shot prompt and its answer).
+        flash_attn: use llama.cpp's flash attention (faster prompt processing on CPU;
+            answers may differ in rare near-ties, as with any change of kernel).
         preload: load the model in the constructor, so a missing dependency or a corrupt
             file fails here rather than at the first decision; ``False`` defers it to the
             first request.
@@ -110,6 +201,8 @@ class LlamaCppClient(LLMClient):
         seed: int = 0,
         chat_format: str | None = None,
         reuse_prompt: bool = True,
+        prompt_cache_mib: float = 256.0,
+        flash_attn: bool = False,
         preload: bool = True,
         verbose: bool = False,
     ) -> None:
@@ -120,6 +213,11 @@ class LlamaCppClient(LLMClient):
             raise ConfigError(f"n_threads must be >= 1 (or None for all cores), got {n_threads}")
         if temperature < 0:
             raise ConfigError(f"temperature must be >= 0, got {temperature}")
+        if not (math.isfinite(prompt_cache_mib) and prompt_cache_mib >= 0):
+            raise ConfigError(
+                f"prompt_cache_mib must be a size in MiB >= 0 (0 turns the store off), "
+                f"got {prompt_cache_mib!r}"
+            )
         if repeat_penalty <= 0:
             raise ConfigError(f"repeat_penalty must be > 0 (1.0 is none), got {repeat_penalty}")
         self.model_path = resolve_model_path(model)
@@ -133,7 +231,10 @@ class LlamaCppClient(LLMClient):
         self.seed = seed
         self.chat_format = chat_format
         self.reuse_prompt = reuse_prompt
+        self.prompt_cache_mib = prompt_cache_mib
+        self.flash_attn = flash_attn
         self.verbose = verbose
+        self._states = _StateStore(int(prompt_cache_mib * 2**20))
         self._lock = threading.Lock()
         self._llama: Any = None
         self._formatter: _Formatter | None = None
@@ -157,6 +258,19 @@ class LlamaCppClient(LLMClient):
         with self._lock:
             self._load()
         return self._folds_system
+
+    @property
+    def prompt_cache_info(self) -> PromptCacheInfo:
+        """What the store of earlier requests' KV states holds and how often it served."""
+        with self._lock:
+            st = self._states
+            return PromptCacheInfo(
+                states=len(st.states),
+                bytes=st.bytes,
+                budget_bytes=st.budget_bytes,
+                saved=st.saved,
+                restored=st.restored,
+            )
 
     def format_prompt(self, messages: Sequence[Message]) -> str:
         """The prompt text ``messages`` become under this model's chat template."""
@@ -213,6 +327,8 @@ class LlamaCppClient(LLMClient):
             stop = list(dict.fromkeys([*rendered.stop, *(s.stop or [])]))
             if not self.reuse_prompt:
                 llama.reset()
+            else:
+                self._start_from_best_state(llama, tokens)
             # llama.cpp re-evaluates at least one prompt token to get fresh logits.
             reusable = min(_common_prefix(llama._input_ids.tolist(), tokens), len(tokens) - 1)
             _perf_reset(llama)
@@ -229,6 +345,8 @@ class LlamaCppClient(LLMClient):
             except (ValueError, RuntimeError) as exc:
                 raise LLMError(f"llama.cpp failed to generate: {exc}") from exc
             prompt_ms, evaluated = _perf_prompt(llama)
+            if self.reuse_prompt and evaluated >= _SAVE_MIN_EVALUATED:
+                self._save_state(llama)
             latency = time.perf_counter() - started
         # Models whose KV cache cannot drop a suffix (sliding-window attention) process the
         # whole prompt again; the evaluated count shows it. A one-token remainder is
@@ -254,8 +372,48 @@ class LlamaCppClient(LLMClient):
                 self._llama.close()
             self._llama = None
             self._grammars.clear()
+            self._states.clear()
 
     # -- internals ---------------------------------------------------------------
+
+    def _start_from_best_state(self, llama: Any, tokens: list[int]) -> None:
+        """Load the saved state sharing most of ``tokens``, if it beats the live cache."""
+        if not self._states.states:
+            return
+        state, shared = self._states.best(np.asarray(tokens, dtype=np.int32))
+        live = _common_prefix(llama._input_ids.tolist(), tokens)
+        if state is None or shared < live + _RESTORE_MIN_GAIN:
+            return
+        import llama_cpp
+
+        buf = (ctypes.c_uint8 * len(state.data)).from_buffer_copy(state.data)
+        llama._ctx.kv_cache_seq_rm(-1, 0, -1)
+        if llama_cpp.llama_state_seq_set_data(llama._ctx.ctx, buf, len(state.data), 0) == 0:
+            logger.warning("%s: could not restore a saved prompt state; dropping it", self._name)
+            self._states.states.remove(state)
+            llama.reset()
+            return
+        n = len(state.tokens)
+        llama.input_ids[:n] = state.tokens
+        llama.n_tokens = n
+        llama._requires_eval = True
+        self._states.touch(state)
+        self._states.restored += 1
+
+    def _save_state(self, llama: Any) -> None:
+        """Keep the KV state of what the context holds now (prompt and answer)."""
+        import llama_cpp
+
+        ctx = llama._ctx.ctx
+        size = int(llama_cpp.llama_state_seq_get_size(ctx, 0))
+        if size == 0 or size > self._states.budget_bytes:
+            return
+        buf = (ctypes.c_uint8 * size)()
+        written = int(llama_cpp.llama_state_seq_get_data(ctx, buf, size, 0))
+        if written == 0:
+            return
+        tokens = np.array(llama._input_ids, dtype=np.int32)
+        self._states.add(_SavedState(tokens=tokens, data=bytes(memoryview(buf)[:written])))
 
     def _load(self) -> Any:
         if self._llama is not None:
@@ -271,6 +429,7 @@ class LlamaCppClient(LLMClient):
                 n_threads=self.n_threads,
                 n_threads_batch=self.n_threads,
                 n_batch=self.n_batch,
+                flash_attn=self.flash_attn,
                 seed=self.seed,
                 verbose=self.verbose,
             )
@@ -443,6 +602,13 @@ def _token_text(llama: Any, token: int) -> str:
     if token < 0:
         return ""
     return bytes(llama.detokenize([token], special=True)).decode("utf-8", errors="ignore")
+
+
+def _shared_prefix(a: np.ndarray, b: np.ndarray) -> int:
+    """How many leading tokens two int arrays share."""
+    n = min(len(a), len(b))
+    differ = np.flatnonzero(a[:n] != b[:n])
+    return int(differ[0]) if len(differ) else n
 
 
 def _common_prefix(a: Sequence[int], b: Sequence[int]) -> int:
