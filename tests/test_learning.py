@@ -749,3 +749,21 @@ def test_a_same_key_memory_is_logged_as_a_replacement_not_growth(tmp_path: Path)
     )
     assert report.added_by_kind() == {"success": 2}
     assert report.replaced_by_kind() == {"success": 1}
+
+
+@pytest.mark.parametrize(("description", "style"), [("full", "full"), ("compact", "compact")])
+def test_cli_teacher_reflector_writes_in_the_description_style(
+    description: str, style: str
+) -> None:
+    import argparse
+
+    from dilu.cli.learn import build_reflector
+    from dilu.reflect.teacher_reflector import TeacherReflector
+    from dilu.testing import ScriptedLLM
+
+    args = argparse.Namespace(
+        reflector="teacher", lookback=3, description=description, teacher_check=False
+    )
+    reflector = build_reflector(args, ScriptedLLM.always(1))
+    assert isinstance(reflector, TeacherReflector)
+    assert reflector.teacher.reasoning == style

@@ -59,3 +59,57 @@ def test_stable_order_keeps_the_prefix_when_the_same_shots_come_back():
     assert by_similarity[-2].content == "reason 2"  # the most similar right before the question
     with pytest.raises(ConfigError, match="shot_order"):
         PromptBuilder(shot_order="random")  # type: ignore[arg-type]
+
+
+def _dated(i):
+    from datetime import datetime, timedelta, timezone
+
+    start = datetime(2026, 1, 1, tzinfo=timezone.utc)
+    return _exp(i).model_copy(
+        update={
+            "id": f"e{i}",
+            "provenance": Provenance(source="seed", created_at=start + timedelta(i)),
+        }
+    )
+
+
+def _reasons(msgs):
+    return [m.content for m in msgs[2:-1:2]]
+
+
+def test_reuse_order_keeps_the_shots_an_earlier_prompt_led_with():
+    e = [_dated(i) for i in range(6)]
+    b = PromptBuilder(shot_order="reuse")
+    t = ScenarioText(description="a", actions="1 IDLE", key="a")
+    # Nothing built yet: stable order.
+    assert _reasons(b.build(t, [e[3], e[2], e[4]])) == ["reason 2", "reason 3", "reason 4"]
+    # e1 is older than e2 and e3, so the stable order would put it first; "reuse" keeps
+    # the run e2, e3 that the first prompt led with.
+    assert _reasons(b.build(t, [e[1], e[2], e[3]])) == ["reason 2", "reason 3", "reason 1"]
+    assert _reasons(PromptBuilder().build(t, [e[1], e[2], e[3]]))[0] == "reason 1"
+    # A layout two prompts back counts too; the longest shared run wins.
+    b.build(t, [e[0], e[5]])
+    assert _reasons(b.build(t, [e[4], e[2], e[3], e[0]]))[:3] == [
+        "reason 2",
+        "reason 3",
+        "reason 4",
+    ]
+    # Same shots, same layout as the last time they were seen.
+    assert _reasons(b.build(t, [e[1], e[3], e[2]])) == ["reason 2", "reason 3", "reason 1"]
+
+
+def test_reuse_history_is_bounded_and_checked():
+    import pytest
+
+    from dilu.errors import ConfigError
+
+    e = [_dated(i) for i in range(4)]
+    b = PromptBuilder(shot_order="reuse", reuse_history=1)
+    t = ScenarioText(description="a", actions="1 IDLE", key="a")
+    b.build(t, [e[2], e[3]])
+    b.build(t, [e[0]])  # pushes the (e2, e3) layout out of a one-layout history
+    assert _reasons(b.build(t, [e[1], e[2], e[3]])) == ["reason 1", "reason 2", "reason 3"]
+    with pytest.raises(ConfigError, match="reuse_history"):
+        PromptBuilder(shot_order="reuse", reuse_history=0)
+    with pytest.raises(ConfigError, match="'reuse'"):
+        PromptBuilder(shot_order="cache")  # type: ignore[arg-type]

@@ -251,6 +251,47 @@ def test_explain_is_compact_and_ends_with_a_parseable_decision(
         assert 30 <= len(text.split()) <= 130, text
 
 
+_COMPACT_SCENES = [
+    [],
+    [car(1, 1, 222.0, 17.0), car(2, 0, 201.0, 25.0), car(3, 2, 199.0, 25.0)],
+    [car(1, 1, 232.0, 15.0), car(2, 2, 201.0, 25.0)],
+    [car(1, 1, 207.0, 15.0), car(2, 0, 200.0, 25.0), car(3, 2, 200.0, 25.0)],
+    [car(1, 1, 240.0, 20.0), car(2, 2, 215.0, 27.0)],
+]
+
+
+@pytest.mark.parametrize("others", _COMPACT_SCENES)
+def test_compact_reasoning_says_the_same_judgements_in_fewer_words(
+    teacher: TeacherDriver, others: list[VehicleState]
+) -> None:
+    compact = TeacherDriver(reasoning="compact")
+    scene = make_scene(others)
+    assert compact.decide(scene).action is teacher.decide(scene).action
+    for action in scene.available_actions:
+        full, short = teacher.explain(scene, action), compact.explain(scene, action)
+        assert short.splitlines()[-1] == f"{DECISION_PREFIX} {action.value}"
+        assert FinalLineDecoder().parse(short, scene.available_actions) is action
+        assert len(short.split()) < 0.8 * len(full.split()), (full, short)
+        # The ego's lane and speed are in the question, not repeated.
+        assert not short.startswith("I am in lane")
+        # Every vehicle the full text names, the compact one names too.
+        for v in others:
+            assert (f"vehicle {v.id}" in full.lower()) == (f"vehicle {v.id}" in short), short
+        # A chosen action is named by its label, as compact descriptions list actions.
+        assert f"{action.name}" in short.splitlines()[-2]
+
+
+def test_compact_reasoning_states_the_leader_numbers() -> None:
+    scene = make_scene([car(1, 1, 232.0, 15.0), car(2, 2, 201.0, 25.0)])
+    text = TeacherDriver(reasoning="compact").decide(scene).raw_text
+    first = text.splitlines()[0]
+    closing = LEVELS[6] - 15.0
+    gap = 232.0 - 200.0 - 5.0  # bumper to bumper: both cars are 5 m long
+    assert first.startswith("Ahead: vehicle 1 at ")
+    assert f"15.0 m/s, closing {closing:.1f} m/s" in first
+    assert f"TTC {gap / closing:.1f} s" in first
+
+
 def test_constructor_rejects_bad_thresholds() -> None:
     with pytest.raises(ConfigError, match="min_gap_m"):
         TeacherDriver(min_gap_m=-1.0)
@@ -258,6 +299,8 @@ def test_constructor_rejects_bad_thresholds() -> None:
         TeacherDriver(horizon_s=0.0)
     with pytest.raises(ConfigError, match="cruise_speed_mps"):
         TeacherDriver(cruise_speed_mps=0.0)
+    with pytest.raises(ConfigError, match="reasoning must be 'full' or 'compact'"):
+        TeacherDriver(reasoning="short")  # type: ignore[arg-type]
 
 
 # ---------------------------------------------------------------- blame and reflection

@@ -6,6 +6,7 @@ cache a prompt prefix (llama.cpp, vLLM) process it once.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from typing import Any, Literal
 
@@ -22,7 +23,7 @@ __all__ = [
     "prompt_options",
 ]
 
-ShotOrder = Literal["similarity", "stable"]
+ShotOrder = Literal["similarity", "stable", "reuse"]
 """How recalled experiences are laid out in the prompt (see `PromptBuilder`)."""
 
 DEFAULT_SYSTEM_PROMPT = f"""\
@@ -62,21 +63,31 @@ class PromptBuilder:
     """Makes the messages for one decision.
 
     Order: the system text; then one (question, answer) pair per recalled
-    experience; then the current question. The same inputs always give the same
-    messages. ``shot_order`` lays out the recalled experiences:
+    experience; then the current question. ``shot_order`` lays out the recalled
+    experiences:
 
     - ``"stable"`` (default): oldest first (by creation time, then id), whatever
       their similarity. Consecutive decisions often recall some of the same
       experiences in a different similarity order; a stable order keeps more of
       the prompt identical to the previous one, which a prefix-caching backend
       (llama.cpp, vLLM) does not process again (docs/embedded-llm.md measures it).
+    - ``"reuse"``: first the longest run of leading experiences that one of the
+      last ``reuse_history`` prompts built here also led with, then the rest in
+      stable order. When the recalled set changes by one experience, the others
+      keep their places, so a backend that keeps earlier prompts' states
+      (`LlamaCppClient`'s ``prompt_cache_mib``) reuses them. The layout then
+      depends on what was built before, not only on the inputs.
     - ``"similarity"``: the least similar first, so that the most similar sits
       right before the current question.
+
+    With ``"stable"`` and ``"similarity"`` the same inputs always give the same
+    messages.
 
     Args:
         system_prompt: the fixed instructions.
         intention: the driving intention stated in every question.
-        shot_order: ``"similarity"`` or ``"stable"``.
+        shot_order: ``"stable"``, ``"reuse"`` or ``"similarity"``.
+        reuse_history: how many earlier layouts ``"reuse"`` remembers.
     """
 
     def __init__(
@@ -84,12 +95,20 @@ class PromptBuilder:
         system_prompt: str = DEFAULT_SYSTEM_PROMPT,
         intention: str = DEFAULT_INTENTION,
         shot_order: ShotOrder = "stable",
+        reuse_history: int = 32,
     ) -> None:
-        if shot_order not in ("similarity", "stable"):
-            raise ConfigError(f"shot_order must be 'similarity' or 'stable', got {shot_order!r}")
+        if shot_order not in ("similarity", "stable", "reuse"):
+            raise ConfigError(
+                f"shot_order must be 'stable', 'reuse' or 'similarity', got {shot_order!r}"
+            )
+        if reuse_history < 1:
+            raise ConfigError(f"reuse_history must be at least 1 layout, got {reuse_history}")
         self.system_prompt = system_prompt
         self.intention = intention
         self.shot_order: ShotOrder = shot_order
+        self.reuse_history = reuse_history
+        self._layouts: list[tuple[str, ...]] = []
+        self._lock = threading.Lock()
 
     def question(self, scenario: str, actions: str) -> str:
         """The user message for one scenario."""
@@ -101,10 +120,12 @@ class PromptBuilder:
     def build(self, scenario: ScenarioText, recalled: Sequence[Experience] = ()) -> list[Message]:
         """Return the messages for ``scenario`` with ``recalled`` given most similar first."""
         messages = [Message(role="system", content=self.system_prompt)]
-        if self.shot_order == "stable":
-            shots = sorted(recalled, key=lambda e: (e.provenance.created_at, e.id))
-        else:
+        if self.shot_order == "similarity":
             shots = list(reversed(recalled))
+        else:
+            shots = sorted(recalled, key=lambda e: (e.provenance.created_at, e.id))
+            if self.shot_order == "reuse":
+                shots = self._reuse_layout(shots)
         for exp in shots:
             messages.append(
                 Message(role="user", content=self.question(exp.scenario, exp.actions or ""))
@@ -115,12 +136,33 @@ class PromptBuilder:
         )
         return messages
 
+    def _reuse_layout(self, shots: list[Experience]) -> list[Experience]:
+        """``shots`` (in stable order) led by the longest run an earlier layout led with."""
+        by_id = {e.id: e for e in shots}
+        with self._lock:
+            lead: tuple[str, ...] = ()
+            for layout in reversed(self._layouts):  # the most recent wins ties
+                n = 0
+                while n < len(layout) and layout[n] in by_id and layout[n] not in layout[:n]:
+                    n += 1
+                if n > len(lead):
+                    lead = layout[:n]
+            ordered = [by_id[i] for i in lead] + [e for e in shots if e.id not in lead]
+            ids = tuple(e.id for e in ordered)
+            if ids in self._layouts:
+                self._layouts.remove(ids)
+            if ids:
+                self._layouts.append(ids)
+                del self._layouts[: -self.reuse_history]
+        return ordered
+
 
 def prompt_options(
     description: str = "full",
     *,
     risk_facts: bool = False,
     intention: str = DEFAULT_INTENTION,
+    shot_order: ShotOrder = "stable",
 ) -> dict[str, Any]:
     """`DriverAgent` keyword arguments for a highway description style.
 
@@ -128,7 +170,7 @@ def prompt_options(
     ``HighwayDescriptor(style="compact")`` with `COMPACT_SYSTEM_PROMPT` and
     re-describes recalled experiences compactly, so every question in the prompt
     has the same short form. ``dilu drive --compact`` and the evaluation config's
-    ``description`` option use this.
+    ``description`` option use this. ``shot_order`` is `PromptBuilder`'s.
 
     Raises:
         ConfigError: ``description`` is neither ``"full"`` nor ``"compact"``.
@@ -145,6 +187,7 @@ def prompt_options(
         "prompt_builder": PromptBuilder(
             system_prompt=COMPACT_SYSTEM_PROMPT if compact else DEFAULT_SYSTEM_PROMPT,
             intention=intention,
+            shot_order=shot_order,
         ),
         "redescribe_examples": compact,
     }

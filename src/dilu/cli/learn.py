@@ -113,7 +113,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         const="compact",
         default="full",
         help="describe scenes in short lines (as dilu drive --compact); stored experiences "
-        "keep the text the agent read",
+        "keep the text the agent read, and the teacher reflector writes its corrections "
+        "in its compact reasoning style",
     )
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
     p.add_argument(
@@ -191,12 +192,14 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     """The reflector ``--reflector`` names."""
     if args.reflector == "none":
         return None
+    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
+
     if args.reflector == "teacher":
         from dilu.reflect.teacher_reflector import TeacherReflector
 
-        return TeacherReflector(lookback=args.lookback)
+        style: ReasoningStyle = "compact" if args.description == "compact" else "full"
+        return TeacherReflector(TeacherDriver(reasoning=style), lookback=args.lookback)
     from dilu.reflect.llm import LLMReflector
-    from dilu.reflect.teacher import TeacherDriver
 
     return LLMReflector(
         llm,

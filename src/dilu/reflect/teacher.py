@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, replace
+from typing import Literal
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict
@@ -34,7 +35,10 @@ from dilu.reflect.forecast import (
 )
 from dilu.types import Action, Decision, DecisionPath, DecodeStatus, Scene
 
-__all__ = ["SafetyAssessment", "TeacherDriver"]
+__all__ = ["ReasoningStyle", "SafetyAssessment", "TeacherDriver"]
+
+ReasoningStyle = Literal["full", "compact"]
+"""How the teacher words its reasoning: full sentences, or one terse line per option."""
 
 _LANE_CHANGES = (Action.LANE_LEFT, Action.LANE_RIGHT)
 _KEEP_ORDER = (Action.FASTER, Action.IDLE, Action.SLOWER)
@@ -185,6 +189,12 @@ class TeacherDriver(Policy):
             stopped traffic may wait just out of view.
         perception_distance: how far ahead and behind (m) vehicles are considered.
         time_step_s: time step of the forecasts (s).
+        reasoning: how the written reasoning reads. ``"full"``: sentences, starting
+            with the ego's lane and speed. ``"compact"``: the same judgements and
+            numbers in one terse line per option, actions named by their labels
+            (``IDLE``, ``LANE_LEFT``, ...) as compact scene descriptions list them;
+            about half the tokens, so an LLM that copies the length of its few-shot
+            examples generates about half as many.
 
     Raises:
         ConfigError: a parameter is out of range.
@@ -217,6 +227,7 @@ class TeacherDriver(Policy):
         sight_check: bool = True,
         perception_distance: float = 100.0,
         time_step_s: float = 0.1,
+        reasoning: ReasoningStyle = "full",
     ) -> None:
         positive = {
             "comfort_brake_mps2": comfort_brake_mps2,
@@ -284,6 +295,11 @@ class TeacherDriver(Policy):
         self.sight_check = sight_check
         self.perception_distance = perception_distance
         self.time_step_s = time_step_s
+        if reasoning not in ("full", "compact"):
+            raise ConfigError(
+                f"TeacherDriver reasoning must be 'full' or 'compact', got {reasoning!r}"
+            )
+        self.reasoning: ReasoningStyle = reasoning
 
     def __repr__(self) -> str:
         return (
@@ -399,7 +415,9 @@ class TeacherDriver(Policy):
             if v.lane == far and v.heading * away < DRIFT_HEADING
         }
 
-    def _assess(self, scene: Scene, action: Action, *, cautious: bool = False) -> SafetyAssessment:
+    def _assess(
+        self, scene: Scene, action: Action, *, cautious: bool = False, brief: bool = False
+    ) -> SafetyAssessment:
         lane, _ = ego_occupancy(scene, action, self.horizon_s, self.lane_change_s)
         found = self._encounters(scene, action, self.horizon_s, brake=True, cautious=cautious)
         min_gap = self.lane_change_gap_m if cautious else self.min_gap_m
@@ -408,7 +426,9 @@ class TeacherDriver(Policy):
                 action=action,
                 lane=lane,
                 safe=True,
-                reason=f"no vehicle shares lane {lane} with me within "
+                reason=f"lane {lane} clear for {self.perception_distance:.0f} m"
+                if brief
+                else f"no vehicle shares lane {lane} with me within "
                 f"{self.perception_distance:.0f} m",
             )
         worst = min(found, key=lambda e: e.min_gap)
@@ -419,19 +439,24 @@ class TeacherDriver(Policy):
         min_ttc = min(ttcs) if ttcs else None
         reason = ""
         if worst.min_gap < min_gap:
-            reason = self._gap_reason(scene, worst)
+            reason = self._gap_reason(scene, worst, brief)
         elif min_ttc is not None and min_ttc < self.ttc_unsafe_s:
             critical = min(
                 (e for e in staying if e.min_ttc is not None), key=lambda e: e.min_ttc or 0.0
             )
             reason = (
-                f"the time to collision with vehicle {critical.vehicle.id} would drop to "
+                f"TTC with vehicle {critical.vehicle.id} would drop to {min_ttc:.1f} s"
+                if brief
+                else f"the time to collision with vehicle {critical.vehicle.id} would drop to "
                 f"{min_ttc:.1f} s"
             )
         safe = not reason
         if safe:
+            gap = max(worst.min_gap, 0)
             reason = (
-                f"the nearest vehicle, {worst.vehicle.id}, stays {max(worst.min_gap, 0):.0f} m away"
+                f"vehicle {worst.vehicle.id} stays {gap:.0f} m away"
+                if brief
+                else f"the nearest vehicle, {worst.vehicle.id}, stays {gap:.0f} m away"
             )
         return SafetyAssessment(
             action=action,
@@ -443,24 +468,33 @@ class TeacherDriver(Policy):
             vehicle_id=worst.vehicle.id,
         )
 
-    def _gap_reason(self, scene: Scene, enc: Encounter) -> str:
+    def _gap_reason(self, scene: Scene, enc: Encounter, brief: bool = False) -> str:
         v = enc.vehicle
+        gap = max(enc.min_gap, 0)
         if v.lane != enc.lane and abs(v.heading) < DRIFT_HEADING:
+            if brief:
+                return f"vehicle {v.id} in lane {v.lane} may move into lane {enc.lane}"
             return f"vehicle {v.id} in lane {v.lane} could move into lane {enc.lane} next to me"
         if enc.gaps[0] < 0:
+            if brief:
+                return f"vehicle {v.id} alongside in lane {enc.lane}"
             return f"vehicle {v.id} is alongside me in lane {enc.lane}"
         if enc.ahead:
+            if brief:
+                return f"{gap:.0f} m behind vehicle {v.id} even braking"
             return (
-                f"I would close to {max(enc.min_gap, 0):.0f} m behind vehicle {v.id} "
+                f"I would close to {gap:.0f} m behind vehicle {v.id} "
                 f"in lane {enc.lane} even braking a second later"
             )
         if enc.lane != scene.ego.lane:
+            if brief:
+                return f"vehicle {v.id} behind in lane {enc.lane} would come within {gap:.0f} m"
             return (
                 f"vehicle {v.id} behind in lane {enc.lane} would come within "
-                f"{max(enc.min_gap, 0):.0f} m unless it brakes harder than "
+                f"{gap:.0f} m unless it brakes harder than "
                 f"{self.rear_brake_mps2:g} m/s²"
             )
-        return f"vehicle {v.id} behind would come within {max(enc.min_gap, 0):.0f} m"
+        return f"vehicle {v.id} behind would come within {gap:.0f} m"
 
     def _wanted_gap(self, speed: FloatArray, closing: FloatArray) -> FloatArray:
         shed: FloatArray = np.maximum(closing, 0.0) ** 2 / (2.0 * self.comfort_brake_mps2)
@@ -552,9 +586,11 @@ class TeacherDriver(Policy):
         available = list(scene.available_actions) or [Action.IDLE]
         settling = ego_target_lane(scene)
         options: dict[Action, _Option] = {}
+        # The written reasoning quotes the assessments' reasons; compact text wants them short.
+        brief = self.reasoning == "compact"
         keep_prospect = self._prospect(scene, Action.IDLE)
         for action in available:
-            assessment = self._assess(scene, action)
+            assessment = self._assess(scene, action, brief=brief)
             comfortable = self._comfortable(scene, action, self.comfort_horizon_s)
             if action in _LANE_CHANGES:
                 prospect = self._prospect(scene, action)
@@ -563,7 +599,7 @@ class TeacherDriver(Policy):
                     - keep_prospect
                     - self.politeness * self._imposed_braking(scene, action)
                 )
-                caution = self._assess(scene, action, cautious=True)
+                caution = self._assess(scene, action, cautious=True, brief=brief)
                 options[action] = _Option(action, assessment, comfortable, prospect, gain, caution)
             else:
                 options[action] = _Option(action, assessment, comfortable, keep_prospect)
@@ -659,6 +695,8 @@ class TeacherDriver(Policy):
     # ------------------------------------------------------------------ writing
 
     def _write(self, analysis: _Analysis, action: Action) -> str:
+        if self.reasoning == "compact":
+            return self._write_compact(analysis, action)
         scene = analysis.scene
         ego = scene.ego
         lines = [f"I am in lane {ego.lane} of {scene.lanes_count} at {ego.speed:.1f} m/s."]
@@ -777,3 +815,111 @@ class TeacherDriver(Policy):
                 return f"So I {_VERB[action]}, although that is unsafe."
             return f"So I {_VERB[action]}, although {opt.assessment.reason}."
         return f"So I {_VERB[action]}."
+
+    # ------------------------------------------------------------------ compact writing
+
+    def _write_compact(self, analysis: _Analysis, action: Action) -> str:
+        """The judgements `_write` states, one terse line per option.
+
+        No line for the ego's lane and speed: the question already gives them.
+        """
+        said: set[str] = set()
+        lines = [self._ahead_compact(analysis), self._keep_compact(analysis, said)]
+        for change in _LANE_CHANGES:
+            line = self._change_compact(analysis, change, said)
+            if line:
+                lines.append(line)
+        lines.append(self._conclusion_compact(analysis, action, said))
+        lines.append(f"{DECISION_PREFIX} {action.value}")
+        return "\n".join(lines)
+
+    @staticmethod
+    def _brief_because(reason: str, said: set[str]) -> str:
+        """``", <reason>"`` the first time a reason is given, ``", same reason"`` after."""
+        if reason in said:
+            return ", same reason"
+        said.add(reason)
+        return f", {reason}"
+
+    def _ahead_compact(self, analysis: _Analysis) -> str:
+        ego = analysis.scene.ego
+        moving = f"Moving into lane {analysis.lane}. " if analysis.lane != ego.lane else ""
+        leader = analysis.leader
+        if leader is None:
+            return f"{moving}Ahead: clear for {self.perception_distance:.0f} m."
+        v = leader.vehicle
+        gap = max(float(leader.gaps[0]), 0.0)
+        where = "" if v.lane == analysis.lane else f" moving in from lane {v.lane}"
+        text = f"{moving}Ahead: vehicle {v.id}{where} at {gap:.0f} m, {v.speed:.1f} m/s"
+        closing = ego.speed - v.speed
+        if closing > 0.1:
+            text += f", closing {closing:.1f} m/s, TTC {gap / closing:.1f} s."
+        else:
+            text += ", not closing."
+        if analysis.blocked:
+            text += " Blocked: it is slower than my lowest speed."
+        return text
+
+    def _keep_compact(self, analysis: _Analysis, said: set[str]) -> str:
+        opts = analysis.options
+        headway = f"{self.time_headway_s:g} s"
+        faster = opts.get(Action.FASTER)
+        idle = opts.get(Action.IDLE)
+        slower = opts.get(Action.SLOWER)
+        if faster is not None and faster.comfortable and faster.assessment.safe:
+            return "FASTER: keeps a safe gap."
+        if idle is not None and idle.comfortable and idle.assessment.safe:
+            if faster is None:
+                return "Top speed; IDLE: safe."
+            if analysis.sight_limited:
+                return (
+                    f"FASTER: could not slow down within my {self.perception_distance:.0f} m "
+                    "view. IDLE: safe."
+                )
+            return f"FASTER: headway under {headway}. IDLE: safe."
+        if idle is not None and not idle.assessment.safe:
+            first = "IDLE: unsafe" + self._brief_because(idle.assessment.reason, said)
+        elif faster is None:
+            first = f"IDLE at top speed: headway under {headway}"
+        else:
+            first = f"FASTER, IDLE: headway under {headway}"
+        if slower is not None and not slower.assessment.safe:
+            return f"{first}. SLOWER: unsafe{self._brief_because(slower.assessment.reason, said)}."
+        return f"{first}; staying means SLOWER."
+
+    def _change_compact(self, analysis: _Analysis, change: Action, said: set[str]) -> str:
+        scene = analysis.scene
+        target = analysis.lane + (-1 if change is Action.LANE_LEFT else 1)
+        if not 0 <= target < scene.lanes_count:
+            return ""
+        label = change.name
+        opt = analysis.options.get(change)
+        if opt is None:
+            return f"{label}: not possible now."
+        a = opt.assessment
+        if not a.safe:
+            return f"{label}: unsafe{self._brief_because(a.reason, said)}."
+        if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
+            return f"{label}: wait until my lane change ends."
+        prospect = opt.prospect_mps
+        here = analysis.options[analysis.keep].prospect_mps
+        if analysis.blocked and opt.gain_mps > 0:
+            return f"{label}: possible, lane {target} allows {prospect:.1f} m/s."
+        if not opt.cautious_safe and opt.caution is not None:
+            return f"{label}: risky{self._brief_because(opt.caution.reason, said)}."
+        if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:
+            return f"{label}: safe, lane {target} allows {prospect:.1f} against {here:.1f} m/s."
+        return f"{label}: safe, gains too little."
+
+    @staticmethod
+    def _conclusion_compact(analysis: _Analysis, action: Action, said: set[str]) -> str:
+        opt = analysis.options.get(action)
+        if opt is None:
+            return f"{action.name} is not available, yet I choose it."
+        if not opt.assessment.safe:
+            if action is analysis.choice:
+                return f"All risky; {action.name} leaves the most room."
+            if opt.assessment.reason in said:
+                return f"So {action.name}, although unsafe."
+            return f"So {action.name}, although {opt.assessment.reason}."
+        return f"So {action.name}."
