@@ -9,10 +9,10 @@ reused from the KV cache, and generated.
 
 Then, on the same scenes and without the LLM, the non-LLM stages are timed again with
 the MiniLM text embedder. Finally the first prompts of the run are replayed
-(one generated token each) through three fresh clients side by side: prefix reuse on,
-reuse off, and reuse on with the few-shot examples in a stable order (by experience
-id) instead of by similarity, to show what prompt-prefix caching saves and what a
-cache-friendly prompt order would add.
+(one generated token each) through three fresh clients side by side: the default
+(prefix reuse from the live KV cache and from the store of earlier prompts' states),
+the live cache only (``prompt_cache_mib=0``), and no reuse at all, to show what each
+saves.
 
 Run (one process, background; minutes per episode on a busy 2-core machine):
     PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/decision_latency.py \
@@ -22,6 +22,7 @@ Run (one process, background; minutes per episode on a busy 2-core machine):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import statistics
 import sys
@@ -40,7 +41,7 @@ from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.memory.base import Embedder
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.prompt import PromptBuilder, prompt_options
+from dilu.prompt import prompt_options
 from dilu.types import Completion, GenerationSettings, Message, Scene, StepRecord
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -84,13 +85,6 @@ class RecordingClient(LLMClient):
         return c
 
 
-class StableOrderBuilder(PromptBuilder):
-    """The default layout with the few-shot examples sorted by id, not by similarity."""
-
-    def build(self, scenario, recalled=()):
-        return super().build(scenario, sorted(recalled, key=lambda e: e.id))
-
-
 def pct(values, q):
     return float(np.percentile(np.asarray(values, dtype=float), q)) if values else float("nan")
 
@@ -117,27 +111,57 @@ def main(argv=None):
         default="full",
         help="scene description style (dilu.prompt.prompt_options)",
     )
+    ap.add_argument(
+        "--reasoning",
+        choices=("full", "compact"),
+        default="full",
+        help="the teacher's reasoning style in the memory (TeacherDriver(reasoning=...))",
+    )
+    ap.add_argument(
+        "--prompt-cache-mib",
+        type=float,
+        default=None,
+        help="LlamaCppClient prompt_cache_mib (default: the client's)",
+    )
+    ap.add_argument(
+        "--shot-order",
+        choices=("stable", "reuse", "similarity"),
+        default="stable",
+        help="PromptBuilder shot_order",
+    )
+    ap.add_argument("--flash-attn", action="store_true", help="LlamaCppClient flash_attn=True")
     ap.add_argument("--skip-text", action="store_true", help="skip the text-embedder pass")
     ap.add_argument("--out", type=Path, default=Path("/tmp/logs/decision_latency.json"))
     ap.add_argument("--memory-cache", type=Path, default=None, help="JSONL of teacher memories")
     args = ap.parse_args(argv)
 
     t0 = time.perf_counter()
-    experiences = teacher_experiences(5, args.memory_cache)
+    experiences = teacher_experiences(5, args.memory_cache, args.reasoning)
     embedder = TimedEmbedder(SceneEmbedder())
     memory = FaissMemoryStore(embedder=embedder)
     memory.add(experiences)
     embedder.seconds.clear()
     kwargs = {"model": args.model, "n_threads": args.threads, "preload": True}
+    if args.prompt_cache_mib is not None:
+        kwargs["prompt_cache_mib"] = args.prompt_cache_mib
+    if args.flash_attn:
+        kwargs["flash_attn"] = True
     if args.max_tokens:
         kwargs["max_tokens"] = args.max_tokens
     embedded = LlamaCppClient(**kwargs)
     llm = RecordingClient(embedded)
-    agent = DriverAgent(llm, memory, few_shot=args.few_shot, **prompt_options(args.description))
+    agent = DriverAgent(
+        llm,
+        memory,
+        few_shot=args.few_shot,
+        **prompt_options(args.description, shot_order=args.shot_order),
+    )
     env = HighwayEnvironment(SETTING)
     print(
         f"{len(experiences)} memories, model {llm.model_name}, threads {embedded.n_threads}, "
-        f"{args.description} description"
+        f"{args.description} description, {args.reasoning} reasoning, "
+        f"{args.shot_order} shot order, prompt store {embedded.prompt_cache_mib:g} MiB, "
+        f"flash attention {args.flash_attn}"
     )
 
     per_decision = []
@@ -222,26 +246,18 @@ def main(argv=None):
             )
 
     # Prompt processing with and without prefix reuse, replayed side by side.
-    replay = {"reuse": [], "no_reuse": [], "stable_order": []}
+    replay = {"stored_states": [], "live_cache_only": [], "no_reuse": []}
     prompts = [r.decision.prompt for r in records if r.decision.prompt][: args.replay]
-    stable_builder = StableOrderBuilder(
-        system_prompt=agent.prompt_builder.system_prompt, intention=agent.intention
-    )
-    descriptor = agent.descriptor
-    stable_prompts = []
-    for rec in records[: len(prompts)]:
-        text = descriptor.describe(rec.scene)
-        recalled = memory.search(text.key, args.few_shot, scene=rec.scene)
-        stable_prompts.append(stable_builder.build(text, agent.examples(recalled)))
     one = GenerationSettings(max_tokens=1)
+    same = {"n_threads": args.threads, "flash_attn": args.flash_attn}
     clients = {
-        "reuse": LlamaCppClient(args.model, n_threads=args.threads),
-        "no_reuse": LlamaCppClient(args.model, n_threads=args.threads, reuse_prompt=False),
-        "stable_order": LlamaCppClient(args.model, n_threads=args.threads),
+        "stored_states": LlamaCppClient(args.model, **same),
+        "live_cache_only": LlamaCppClient(args.model, prompt_cache_mib=0, **same),
+        "no_reuse": LlamaCppClient(args.model, reuse_prompt=False, **same),
     }
-    for i, (msgs, stable) in enumerate(zip(prompts, stable_prompts, strict=True)):
+    for i, msgs in enumerate(prompts):
         for name, client in clients.items():
-            c = client.complete(stable if name == "stable_order" else msgs, one)
+            c = client.complete(msgs, one)
             replay[name].append(
                 {
                     "prompt_tokens": c.prompt_tokens,
@@ -252,6 +268,7 @@ def main(argv=None):
         print(f"replay {i + 1}/{len(prompts)}", flush=True)
     for client in clients.values():
         client.close()
+    cache_info = embedded.prompt_cache_info
     embedded.close()
 
     statuses = Counter(p["status"] for p in per_decision)
@@ -263,6 +280,7 @@ def main(argv=None):
         "episodes": episodes,
         "statuses": dict(statuses),
         "fallback_rate": statuses.get("fallback", 0) / n if n else None,
+        "prompt_cache": dataclasses.asdict(cache_info),
         "wall_s": time.perf_counter() - t0,
     }
     args.out.write_text(
@@ -287,6 +305,14 @@ def main(argv=None):
     ]
     print(row("all but LLM and env", non_llm))
     print(row("whole decision", [p["decision"] for p in per_decision], 1.0, "s"))
+    print(
+        row(
+            "whole decision + env step",
+            [p["decision"] + p["env_step"] for p in per_decision],
+            1.0,
+            "s",
+        )
+    )
     if text_rows:
         print("\n| stage (text embedder) | median | p95 |\n|---|---|---|")
         for key in ("describe", "embed", "recall", "prompt", "decode"):
@@ -305,6 +331,10 @@ def main(argv=None):
                 f"{statistics.median(r['cached'] for r in rows):.0f} | "
                 f"{statistics.median(r['prompt_s'] for r in rows):.2f} s |"
             )
+    print(
+        f"prompt state store: {cache_info.states} states, {cache_info.bytes / 2**20:.0f} MiB, "
+        f"{cache_info.saved} saved, {cache_info.restored} requests restored from one"
+    )
     print(f"total {summary['wall_s']:.0f} s")
     return 0
 

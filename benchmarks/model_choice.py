@@ -52,14 +52,17 @@ MEMORY_SEEDS = tuple(range(100, 106))
 SCENE_SEEDS = tuple(range(200, 240))
 
 
-def teacher_scenes(seeds, every, limit=None, *, setting=SETTING, per_episode=None):
+def teacher_scenes(
+    seeds, every, limit=None, *, setting=SETTING, per_episode=None, reasoning="full"
+):
     """The teacher's frames: ``(seed, step, scene, decision)`` for every ``every``-th decision.
 
     The teacher drives ``setting`` on each seed; at most ``per_episode`` decisions per
-    episode and ``limit`` frames in all (``None``: no bound).
+    episode and ``limit`` frames in all (``None``: no bound). ``reasoning`` is the
+    teacher's writing style (the decisions do not depend on it).
     """
     env = HighwayEnvironment(setting)
-    teacher = TeacherDriver()
+    teacher = TeacherDriver(reasoning=reasoning)
     kept: list[tuple[int, int, Scene, Decision]] = []
     try:
         for seed in seeds:
@@ -79,13 +82,19 @@ def teacher_scenes(seeds, every, limit=None, *, setting=SETTING, per_episode=Non
     return kept
 
 
-def teacher_experiences(every, cache=None):
-    """Teacher experiences from `MEMORY_SEEDS`, cached in ``cache`` (JSONL) when given."""
+def teacher_experiences(every, cache=None, reasoning="full"):
+    """Teacher experiences from `MEMORY_SEEDS`, cached in ``cache`` (JSONL) when given.
+
+    ``reasoning`` is the teacher's writing style (``"full"`` or ``"compact"``); a cache
+    holds one style, so give each style its own file.
+    """
     if cache is not None and cache.exists():
         return [Experience.model_validate_json(line) for line in cache.read_text().splitlines()]
     descriptor = HighwayDescriptor()
     experiences = []
-    for seed, step, scene, decision in teacher_scenes(MEMORY_SEEDS, every, 10_000):
+    for seed, step, scene, decision in teacher_scenes(
+        MEMORY_SEEDS, every, 10_000, reasoning=reasoning
+    ):
         text = descriptor.describe(scene)
         experiences.append(
             Experience(

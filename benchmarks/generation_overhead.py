@@ -1,0 +1,61 @@
+"""Is generation compute-bound, or does llama-cpp-python's sampling loop add to it?
+
+After the same 900-token prompt, 88 greedy tokens are generated through
+``Llama.create_completion`` and through a bare loop of ``eval`` and ``numpy.argmax`` on the
+logits; the times are printed side by side (the default model, two threads).
+
+Run:
+    PYTHONPATH=src python benchmarks/generation_overhead.py
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+
+import numpy as np
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--prompt-tokens", type=int, default=900)
+    ap.add_argument("--tokens", type=int, default=88)
+    args = ap.parse_args(argv)
+
+    import llama_cpp
+
+    from dilu.llm.models import resolve_model_path
+
+    llama = llama_cpp.Llama(
+        model_path=str(resolve_model_path(None)),
+        n_ctx=4096,
+        n_threads=args.threads,
+        n_threads_batch=args.threads,
+        verbose=False,
+    )
+    text = "Vehicle 12 is 34 m ahead in lane 2 at 21.5 m/s, accelerating 0.3 m/s2. " * 60
+    prompt = llama.tokenize(text.encode())[: args.prompt_tokens]
+    for attempt in (1, 2):
+        llama.reset()
+        llama.eval(prompt)
+        t = time.perf_counter()
+        out = llama.create_completion(
+            prompt=prompt, max_tokens=args.tokens, temperature=0.0, repeat_penalty=1.0
+        )
+        n = out["usage"]["completion_tokens"]
+        print(f"create_completion, try {attempt}: {time.perf_counter() - t:.2f} s, {n} tokens")
+    llama.reset()
+    llama.eval(prompt)
+    t = time.perf_counter()
+    for _ in range(args.tokens):
+        logits = np.ctypeslib.as_array(llama._ctx.get_logits_ith(-1), shape=(llama.n_vocab(),))
+        llama.eval([int(np.argmax(logits))])
+    print(f"eval + argmax loop: {time.perf_counter() - t:.2f} s, {args.tokens} tokens")
+    llama.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
