@@ -288,7 +288,7 @@ def test_compact_reasoning_states_the_leader_numbers() -> None:
     closing = LEVELS[6] - 15.0
     gap = 232.0 - 200.0 - 5.0  # bumper to bumper: both cars are 5 m long
     assert first.startswith("Ahead: vehicle 1 at ")
-    assert f"15.0 m/s, closing {closing:.1f} m/s" in first
+    assert f"at {gap:.0f} m, closing {closing:.1f} m/s" in first
     assert f"TTC {gap / closing:.1f} s" in first
 
 

@@ -850,7 +850,8 @@ class TeacherDriver(Policy):
         v = leader.vehicle
         gap = max(float(leader.gaps[0]), 0.0)
         where = "" if v.lane == analysis.lane else f" moving in from lane {v.lane}"
-        text = f"{moving}Ahead: vehicle {v.id}{where} at {gap:.0f} m, {v.speed:.1f} m/s"
+        # Its speed is in the question; the bumper gap and how fast it closes are not.
+        text = f"{moving}Ahead: vehicle {v.id}{where} at {gap:.0f} m"
         closing = ego.speed - v.speed
         if closing > 0.1:
             text += f", closing {closing:.1f} m/s, TTC {gap / closing:.1f} s."
