@@ -695,23 +695,36 @@ class TeacherDriver(Policy):
     # ------------------------------------------------------------------ writing
 
     def _write(self, analysis: _Analysis, action: Action) -> str:
-        if self.reasoning == "compact":
-            return self._write_compact(analysis, action)
-        scene = analysis.scene
-        ego = scene.ego
-        lines = [f"I am in lane {ego.lane} of {scene.lanes_count} at {ego.speed:.1f} m/s."]
-        if analysis.lane != ego.lane:
-            lines[0] += f" I am still moving into lane {analysis.lane}."
+        """The reasoning in the teacher's style, ending with the decision line.
+
+        What is ahead, keeping the lane, each lane change, the conclusion. Full sentences
+        start with the ego's lane and speed; compact lines leave those to the question.
+        """
+        compact = self.reasoning == "compact"
         said: set[str] = set()
-        lines.append(self._ahead_sentence(analysis))
-        lines.append(self._keep_sentence(analysis, said))
+        lines = [] if compact else [self._ego_sentence(analysis)]
+        ahead = self._ahead_compact if compact else self._ahead_sentence
+        keep = self._keep_compact if compact else self._keep_sentence
+        change_line = self._change_compact if compact else self._change_sentence
+        conclusion = self._conclusion_compact if compact else self._conclusion
+        lines.append(ahead(analysis))
+        lines.append(keep(analysis, said))
         for change in _LANE_CHANGES:
-            sentence = self._change_sentence(analysis, change, said)
-            if sentence:
-                lines.append(sentence)
-        lines.append(self._conclusion(analysis, action, said))
+            line = change_line(analysis, change, said)
+            if line:
+                lines.append(line)
+        lines.append(conclusion(analysis, action, said))
         lines.append(f"{DECISION_PREFIX} {action.value}")
         return "\n".join(lines)
+
+    @staticmethod
+    def _ego_sentence(analysis: _Analysis) -> str:
+        scene = analysis.scene
+        ego = scene.ego
+        text = f"I am in lane {ego.lane} of {scene.lanes_count} at {ego.speed:.1f} m/s."
+        if analysis.lane != ego.lane:
+            text += f" I am still moving into lane {analysis.lane}."
+        return text
 
     @staticmethod
     def _because(reason: str, said: set[str]) -> str:
@@ -817,21 +830,6 @@ class TeacherDriver(Policy):
         return f"So I {_VERB[action]}."
 
     # ------------------------------------------------------------------ compact writing
-
-    def _write_compact(self, analysis: _Analysis, action: Action) -> str:
-        """The judgements `_write` states, one terse line per option.
-
-        No line for the ego's lane and speed: the question already gives them.
-        """
-        said: set[str] = set()
-        lines = [self._ahead_compact(analysis), self._keep_compact(analysis, said)]
-        for change in _LANE_CHANGES:
-            line = self._change_compact(analysis, change, said)
-            if line:
-                lines.append(line)
-        lines.append(self._conclusion_compact(analysis, action, said))
-        lines.append(f"{DECISION_PREFIX} {action.value}")
-        return "\n".join(lines)
 
     @staticmethod
     def _brief_because(reason: str, said: set[str]) -> str:
