@@ -108,8 +108,11 @@ class _StateStore:
         return best, length
 
     def touch(self, state: _SavedState) -> None:
-        self.states.remove(state)
+        self.drop(state)
         self.states.append(state)
+
+    def drop(self, state: _SavedState) -> None:
+        self.states.remove(state)
 
     def add(self, state: _SavedState) -> None:
         if len(state.data) > self.budget_bytes:
@@ -325,12 +328,13 @@ class LlamaCppClient(LLMClient):
             max_tokens = s.max_tokens if s.max_tokens is not None else self.max_tokens
             max_tokens = min(max_tokens, self.n_ctx - len(tokens))
             stop = list(dict.fromkeys([*rendered.stop, *(s.stop or [])]))
+            prompt = np.asarray(tokens, dtype=np.int32)
             if not self.reuse_prompt:
                 llama.reset()
             else:
-                self._start_from_best_state(llama, tokens)
+                self._start_from_best_state(llama, prompt)
             # llama.cpp re-evaluates at least one prompt token to get fresh logits.
-            reusable = min(_common_prefix(llama._input_ids.tolist(), tokens), len(tokens) - 1)
+            reusable = min(_shared_prefix(llama._input_ids, prompt), len(tokens) - 1)
             _perf_reset(llama)
             try:
                 out = llama.create_completion(
@@ -376,12 +380,12 @@ class LlamaCppClient(LLMClient):
 
     # -- internals ---------------------------------------------------------------
 
-    def _start_from_best_state(self, llama: Any, tokens: list[int]) -> None:
-        """Load the saved state sharing most of ``tokens``, if it beats the live cache."""
+    def _start_from_best_state(self, llama: Any, prompt: np.ndarray) -> None:
+        """Load the saved state sharing most of ``prompt``, if it beats the live cache."""
         if not self._states.states:
             return
-        state, shared = self._states.best(np.asarray(tokens, dtype=np.int32))
-        live = _common_prefix(llama._input_ids.tolist(), tokens)
+        state, shared = self._states.best(prompt)
+        live = _shared_prefix(llama._input_ids, prompt)
         if state is None or shared < live + _RESTORE_MIN_GAIN:
             return
         import llama_cpp
@@ -390,7 +394,7 @@ class LlamaCppClient(LLMClient):
         llama._ctx.kv_cache_seq_rm(-1, 0, -1)
         if llama_cpp.llama_state_seq_set_data(llama._ctx.ctx, buf, len(state.data), 0) == 0:
             logger.warning("%s: could not restore a saved prompt state; dropping it", self._name)
-            self._states.states.remove(state)
+            self._states.drop(state)
             llama.reset()
             return
         n = len(state.tokens)
@@ -605,19 +609,10 @@ def _token_text(llama: Any, token: int) -> str:
 
 
 def _shared_prefix(a: np.ndarray, b: np.ndarray) -> int:
-    """How many leading tokens two int arrays share."""
+    """How many leading tokens two token arrays share."""
     n = min(len(a), len(b))
     differ = np.flatnonzero(a[:n] != b[:n])
     return int(differ[0]) if len(differ) else n
-
-
-def _common_prefix(a: Sequence[int], b: Sequence[int]) -> int:
-    n = 0
-    for x, y in zip(a, b, strict=False):
-        if x != y:
-            break
-        n += 1
-    return n
 
 
 def _perf_reset(llama: Any) -> None:
