@@ -8,7 +8,7 @@ share of decisions whose prompt shares 0, 1, 2, ... leading examples with one of
 Episodes of one setting follow each other, as in one `dilu eval` worker.
 
 Run:
-    python benchmarks/prompt_reuse_sim.py results/protocol --agent dilu-3shot \\
+    PYTHONPATH=src python benchmarks/prompt_reuse_sim.py results/protocol --agent dilu-3shot \\
         --memory results/learning/memory
 """
 
@@ -19,6 +19,8 @@ import json
 import sys
 from collections import Counter, defaultdict
 from pathlib import Path
+
+from dilu.prompt import reuse_order
 
 
 def shared(a, b):
@@ -34,25 +36,13 @@ def stable_key(created):
     return lambda i: (created.get(i, ""), i)
 
 
-def reuse_layout(ids, history):
-    """The builder's ``reuse`` layout of ``ids`` (already in stable order)."""
-    lead = ()
-    for layout in reversed(history):
-        n = 0
-        while n < len(layout) and layout[n] in ids and layout[n] not in layout[:n]:
-            n += 1
-        if n > len(lead):
-            lead = layout[:n]
-    return tuple(lead) + tuple(i for i in ids if i not in lead)
-
-
 def simulate(sequences, slots, order):
     counts = Counter()
     for ids_seq in sequences.values():
         store = []
         history = []
         for ids in ids_seq:
-            layout = reuse_layout(ids, history) if order == "reuse" else ids
+            layout = reuse_order(ids, history) if order == "reuse" else ids
             counts[max((shared(layout, s) for s in store), default=0)] += 1
             for kept in (store, history):
                 if layout in kept:

@@ -21,6 +21,7 @@ __all__ = [
     "PromptBuilder",
     "ShotOrder",
     "prompt_options",
+    "reuse_order",
 ]
 
 ShotOrder = Literal["similarity", "stable", "reuse"]
@@ -140,21 +141,31 @@ class PromptBuilder:
         """``shots`` (in stable order) led by the longest run an earlier layout led with."""
         by_id = {e.id: e for e in shots}
         with self._lock:
-            lead: tuple[str, ...] = ()
-            for layout in reversed(self._layouts):  # the most recent wins ties
-                n = 0
-                while n < len(layout) and layout[n] in by_id and layout[n] not in layout[:n]:
-                    n += 1
-                if n > len(lead):
-                    lead = layout[:n]
-            ordered = [by_id[i] for i in lead] + [e for e in shots if e.id not in lead]
-            ids = tuple(e.id for e in ordered)
+            ids = reuse_order([e.id for e in shots], self._layouts)
+            ordered = [by_id[i] for i in ids]
             if ids in self._layouts:
                 self._layouts.remove(ids)
             if ids:
                 self._layouts.append(ids)
                 del self._layouts[: -self.reuse_history]
         return ordered
+
+
+def reuse_order(ids: Sequence[str], layouts: Sequence[tuple[str, ...]]) -> tuple[str, ...]:
+    """The ``"reuse"`` layout of ``ids`` (given in stable order) after earlier ``layouts``.
+
+    First the longest run of leading ids that one of ``layouts`` also led with (the most
+    recent layout wins ties), then the other ids in their given order.
+    """
+    wanted = set(ids)
+    lead: tuple[str, ...] = ()
+    for layout in reversed(layouts):
+        n = 0
+        while n < len(layout) and layout[n] in wanted and layout[n] not in layout[:n]:
+            n += 1
+        if n > len(lead):
+            lead = layout[:n]
+    return lead + tuple(i for i in ids if i not in lead)
 
 
 def prompt_options(
