@@ -16,6 +16,7 @@ from pydantic import ValidationError
 
 from dilu.config import PROTOCOL_SPEED_LEVELS, HighwaySetting, resolve_setting
 from dilu.envs.base import Environment, StepOutcome
+from dilu.envs.fast_road import install_fast_road
 from dilu.errors import ConfigError, DiLuError, SimulatorError
 from dilu.types import Action, Scene, VehicleState
 
@@ -89,6 +90,10 @@ class HighwayEnvironment(Environment):
             are put into scenes; defaults to 1.5 times the setting's perception
             distance, enough for any descriptor looking that far. Pass
             ``math.inf`` for every vehicle on the road.
+        fast_road: simulate with `dilu.envs.fast_road` (the same trajectories, bit
+            for bit, in less time: it skips only the neighbour and collision tests of
+            vehicles too far away to pass them); ``False`` runs highway-env's own
+            `Road` code. An unsupported highway-env version runs its own code either way.
 
     Raises:
         ConfigError: the setting or an option is invalid.
@@ -102,6 +107,7 @@ class HighwayEnvironment(Environment):
         render: bool = False,
         record_substeps: bool = False,
         scene_range: float | None = None,
+        fast_road: bool = True,
     ) -> None:
         self.setting = resolve_setting(setting)
         if record_substeps and not render:
@@ -117,6 +123,7 @@ class HighwayEnvironment(Environment):
         self.max_decisions = self.setting.decisions
         self._render = render
         self._record_substeps = record_substeps
+        self.fast_road = fast_road
         if render:
             os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
         self._env = self._make(self.setting, render)
@@ -145,6 +152,7 @@ class HighwayEnvironment(Environment):
         render: bool = False,
         record_substeps: bool = False,
         scene_range: float | None = None,
+        fast_road: bool = True,
     ) -> HighwayEnvironment:
         """Build an environment from individual options instead of a named setting.
 
@@ -175,7 +183,13 @@ class HighwayEnvironment(Environment):
             )
         except ValidationError as exc:
             raise ConfigError(f"invalid highway setting: {exc}") from exc
-        return cls(setting, render=render, record_substeps=record_substeps, scene_range=scene_range)
+        return cls(
+            setting,
+            render=render,
+            record_substeps=record_substeps,
+            scene_range=scene_range,
+            fast_road=fast_road,
+        )
 
     @staticmethod
     def _make(setting: HighwaySetting, render: bool) -> Any:
@@ -224,6 +238,8 @@ class HighwayEnvironment(Environment):
             self._env.reset(seed=seed)
         except Exception as exc:
             raise SimulatorError(f"highway-env failed to reset with seed {seed}: {exc}") from exc
+        if self.fast_road:
+            install_fast_road(self._env)
         self._ids = {}
         self._started = True
         self._done = False
