@@ -2,7 +2,10 @@
 
 After the same 900-token prompt, 88 greedy tokens are generated through
 ``Llama.create_completion`` and through a bare loop of ``eval`` and ``numpy.argmax`` on the
-logits; the times are printed side by side (the default model, two threads).
+logits; the times are printed side by side (the default model, two threads). Then the
+cost of evaluating a batch of k tokens after the prompt, with the logits of every token
+(what checking k drafted tokens needs, as speculative or prompt-lookup decoding would)
+and with the last token's only.
 
 Run:
     PYTHONPATH=src python benchmarks/generation_overhead.py
@@ -53,6 +56,29 @@ def main(argv=None):
         logits = np.ctypeslib.as_array(llama._ctx.get_logits_ith(-1), shape=(llama.n_vocab(),))
         llama.eval([int(np.argmax(logits))])
     print(f"eval + argmax loop: {time.perf_counter() - t:.2f} s, {args.tokens} tokens")
+    ctx, n_vocab = llama._ctx, llama.n_vocab()
+    llama.reset()
+    llama.eval(prompt)
+    n = llama.n_tokens
+    for k in (1, 2, 4, 8, 16):
+        best = {}
+        for all_logits in (True, False):
+            times = []
+            for _ in range(5):
+                llama.n_tokens = n
+                ctx.kv_cache_seq_rm(-1, n, -1)
+                t = time.perf_counter()
+                llama._batch.set_batch(batch=prompt[:k], n_past=n, logits_all=all_logits)
+                ctx.decode(llama._batch)
+                if all_logits:
+                    rows = np.ctypeslib.as_array(ctx.get_logits(), shape=(k * n_vocab,))
+                    rows.reshape(k, n_vocab).argmax(axis=1)
+                times.append(time.perf_counter() - t)
+            best[all_logits] = 1000 * min(times)
+        print(
+            f"batch of {k:2d} tokens: {best[True]:.1f} ms with every token's logits, "
+            f"{best[False]:.1f} ms with the last one's"
+        )
     llama.close()
     return 0
 

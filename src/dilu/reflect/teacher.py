@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -697,23 +698,39 @@ class TeacherDriver(Policy):
     def _write(self, analysis: _Analysis, action: Action) -> str:
         """The reasoning in the teacher's style, ending with the decision line.
 
-        What is ahead, keeping the lane, each lane change, the conclusion. Full sentences
-        start with the ego's lane and speed; compact lines leave those to the question.
+        What is ahead, keeping the lane, each lane change, the conclusion. Both styles
+        state the same verdicts (`_keep_verdict`, `_change_verdict`,
+        `_conclusion_verdict`) in their own words (`_WORDS`). Full sentences start with
+        the ego's lane and speed; compact lines leave those to the question.
         """
         compact = self.reasoning == "compact"
+        words = _WORDS[self.reasoning]
         said: set[str] = set()
-        lines = [] if compact else [self._ego_sentence(analysis)]
-        ahead = self._ahead_compact if compact else self._ahead_sentence
-        keep = self._keep_compact if compact else self._keep_sentence
-        change_line = self._change_compact if compact else self._change_sentence
-        conclusion = self._conclusion_compact if compact else self._conclusion
-        lines.append(ahead(analysis))
-        lines.append(keep(analysis, said))
+
+        def say(verdict: _Verdict, **fields: object) -> str:
+            kind, values, reason = verdict
+            if reason is not None:
+                values = {**values, "because": _because(reason, said, compact)}
+            return words[kind].format(**values, **fields)
+
+        lines = (
+            [self._ahead_compact(analysis)]
+            if compact
+            else [
+                self._ego_sentence(analysis),
+                self._ahead_sentence(analysis),
+            ]
+        )
+        first, then = self._keep_verdict(analysis)
+        keep = say(first)
+        lines.append(keep if then is None else say(then, first=keep))
         for change in _LANE_CHANGES:
-            line = change_line(analysis, change, said)
-            if line:
-                lines.append(line)
-        lines.append(conclusion(analysis, action, said))
+            verdict = self._change_verdict(analysis, change)
+            if verdict is not None:
+                side = "left" if change is Action.LANE_LEFT else "right"
+                lines.append(say(verdict, side=side, label=change.name))
+        verb = action.name if compact else _VERB[action]
+        lines.append(say(self._conclusion_verdict(analysis, action, said), verb=verb))
         lines.append(f"{DECISION_PREFIX} {action.value}")
         return "\n".join(lines)
 
@@ -725,14 +742,6 @@ class TeacherDriver(Policy):
         if analysis.lane != ego.lane:
             text += f" I am still moving into lane {analysis.lane}."
         return text
-
-    @staticmethod
-    def _because(reason: str, said: set[str]) -> str:
-        """``": <reason>"`` the first time a reason is given, ``" for the same reason"`` after."""
-        if reason in said:
-            return " for the same reason"
-        said.add(reason)
-        return f": {reason}"
 
     def _ahead_sentence(self, analysis: _Analysis) -> str:
         leader = analysis.leader
@@ -760,85 +769,6 @@ class TeacherDriver(Policy):
             text += ", not closing."
         return text + blocked
 
-    def _keep_sentence(self, analysis: _Analysis, said: set[str]) -> str:
-        opts = analysis.options
-        headway = f"{self.time_headway_s:g} s"
-        faster = opts.get(Action.FASTER)
-        idle = opts.get(Action.IDLE)
-        slower = opts.get(Action.SLOWER)
-        if faster is not None and faster.comfortable and faster.assessment.safe:
-            return "Accelerating keeps a safe gap."
-        if idle is not None and idle.comfortable and idle.assessment.safe:
-            if faster is None:
-                return "I am at my top speed, and keeping it is safe."
-            if analysis.sight_limited:
-                return (
-                    "Accelerating would leave me unable to slow down within my "
-                    f"{self.perception_distance:.0f} m view; keeping my speed is safe."
-                )
-            return f"Accelerating would cut my headway below {headway}; keeping my speed is safe."
-        if idle is not None and not idle.assessment.safe:
-            first = "Keeping my speed is unsafe" + self._because(idle.assessment.reason, said)
-        elif faster is None:
-            first = f"Keeping my top speed would cut my headway below {headway}"
-        else:
-            first = f"Neither accelerating nor keeping my speed leaves a {headway} headway"
-        if slower is not None and not slower.assessment.safe:
-            return (
-                f"{first}; even slowing down is unsafe"
-                f"{self._because(slower.assessment.reason, said)}."
-            )
-        return f"{first}, so staying in my lane means slowing down."
-
-    def _change_sentence(self, analysis: _Analysis, change: Action, said: set[str]) -> str:
-        scene = analysis.scene
-        side = "left" if change is Action.LANE_LEFT else "right"
-        target = analysis.lane + (-1 if change is Action.LANE_LEFT else 1)
-        if not 0 <= target < scene.lanes_count:
-            return ""
-        opt = analysis.options.get(change)
-        if opt is None:
-            return f"Changing {side} is not possible now."
-        a = opt.assessment
-        if not a.safe:
-            return f"Changing {side} is unsafe{self._because(a.reason, said)}."
-        if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
-            return f"Changing {side} must wait until my current lane change ends."
-        prospect = opt.prospect_mps
-        here = analysis.options[analysis.keep].prospect_mps
-        if analysis.blocked and opt.gain_mps > 0:
-            return f"Changing {side} is possible, and lane {target} allows {prospect:.1f} m/s."
-        if not opt.cautious_safe and opt.caution is not None:
-            return f"Changing {side} is risky{self._because(opt.caution.reason, said)}."
-        if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:
-            return (
-                f"Changing {side} is safe and lane {target} allows {prospect:.1f} m/s "
-                f"against {here:.1f} m/s here."
-            )
-        return f"Changing {side} is safe but gains too little."
-
-    def _conclusion(self, analysis: _Analysis, action: Action, said: set[str]) -> str:
-        opt = analysis.options.get(action)
-        if opt is None:
-            return f"{action.name} is not available, yet I choose it."
-        if not opt.assessment.safe:
-            if action is analysis.choice:
-                return f"Every option is risky; {_VERB[action]} leaves the most room, so I do."
-            if opt.assessment.reason in said:
-                return f"So I {_VERB[action]}, although that is unsafe."
-            return f"So I {_VERB[action]}, although {opt.assessment.reason}."
-        return f"So I {_VERB[action]}."
-
-    # ------------------------------------------------------------------ compact writing
-
-    @staticmethod
-    def _brief_because(reason: str, said: set[str]) -> str:
-        """``", <reason>"`` the first time a reason is given, ``", same reason"`` after."""
-        if reason in said:
-            return ", same reason"
-        said.add(reason)
-        return f", {reason}"
-
     def _ahead_compact(self, analysis: _Analysis) -> str:
         ego = analysis.scene.ego
         moving = f"Moving into lane {analysis.lane}. " if analysis.lane != ego.lane else ""
@@ -859,66 +789,144 @@ class TeacherDriver(Policy):
             text += " Blocked: it is slower than my lowest speed."
         return text
 
-    def _keep_compact(self, analysis: _Analysis, said: set[str]) -> str:
+    def _keep_verdict(self, analysis: _Analysis) -> tuple[_Verdict, _Verdict | None]:
+        """What keeping the lane means; a second verdict when it takes two clauses."""
         opts = analysis.options
-        headway = f"{self.time_headway_s:g} s"
+        common = {"headway": f"{self.time_headway_s:g} s", "view": self.perception_distance}
         faster = opts.get(Action.FASTER)
         idle = opts.get(Action.IDLE)
         slower = opts.get(Action.SLOWER)
         if faster is not None and faster.comfortable and faster.assessment.safe:
-            return "FASTER: keeps a safe gap."
+            return ("faster_safe", common, None), None
         if idle is not None and idle.comfortable and idle.assessment.safe:
             if faster is None:
-                return "Top speed; IDLE: safe."
+                return ("top_speed_safe", common, None), None
             if analysis.sight_limited:
-                return (
-                    f"FASTER: could not slow down within my {self.perception_distance:.0f} m "
-                    "view. IDLE: safe."
-                )
-            return f"FASTER: headway under {headway}. IDLE: safe."
+                return ("faster_outruns_sight", common, None), None
+            return ("faster_headway", common, None), None
         if idle is not None and not idle.assessment.safe:
-            first = "IDLE: unsafe" + self._brief_because(idle.assessment.reason, said)
+            first: _Verdict = ("idle_unsafe", common, idle.assessment.reason)
         elif faster is None:
-            first = f"IDLE at top speed: headway under {headway}"
+            first = ("top_speed_headway", common, None)
         else:
-            first = f"FASTER, IDLE: headway under {headway}"
+            first = ("no_headway", common, None)
         if slower is not None and not slower.assessment.safe:
-            return f"{first}. SLOWER: unsafe{self._brief_because(slower.assessment.reason, said)}."
-        return f"{first}; staying means SLOWER."
+            return first, ("then_slower_unsafe", common, slower.assessment.reason)
+        return first, ("then_slow_down", common, None)
 
-    def _change_compact(self, analysis: _Analysis, change: Action, said: set[str]) -> str:
+    def _change_verdict(self, analysis: _Analysis, change: Action) -> _Verdict | None:
+        """What changing lane to one side means; ``None`` where there is no lane."""
         scene = analysis.scene
         target = analysis.lane + (-1 if change is Action.LANE_LEFT else 1)
         if not 0 <= target < scene.lanes_count:
-            return ""
-        label = change.name
+            return None
         opt = analysis.options.get(change)
         if opt is None:
-            return f"{label}: not possible now."
+            return ("change_impossible", {}, None)
         a = opt.assessment
         if not a.safe:
-            return f"{label}: unsafe{self._brief_because(a.reason, said)}."
+            return ("change_unsafe", {}, a.reason)
         if analysis.lane != scene.ego.lane or abs(scene.ego.heading) >= 0.02:
-            return f"{label}: wait until my lane change ends."
-        prospect = opt.prospect_mps
-        here = analysis.options[analysis.keep].prospect_mps
+            return ("change_wait", {}, None)
+        lanes = {
+            "target": target,
+            "prospect": opt.prospect_mps,
+            "here": analysis.options[analysis.keep].prospect_mps,
+        }
         if analysis.blocked and opt.gain_mps > 0:
-            return f"{label}: possible, lane {target} allows {prospect:.1f} m/s."
+            return ("change_unblocks", lanes, None)
         if not opt.cautious_safe and opt.caution is not None:
-            return f"{label}: risky{self._brief_because(opt.caution.reason, said)}."
+            return ("change_risky", {}, opt.caution.reason)
         if opt.gain_mps >= self.lane_gain_mps and analysis.keep is not Action.FASTER:
-            return f"{label}: safe, lane {target} allows {prospect:.1f} against {here:.1f} m/s."
-        return f"{label}: safe, gains too little."
+            return ("change_gains", lanes, None)
+        return ("change_gains_little", {}, None)
 
     @staticmethod
-    def _conclusion_compact(analysis: _Analysis, action: Action, said: set[str]) -> str:
+    def _conclusion_verdict(analysis: _Analysis, action: Action, said: set[str]) -> _Verdict:
         opt = analysis.options.get(action)
+        name = {"name": action.name}
         if opt is None:
-            return f"{action.name} is not available, yet I choose it."
+            return ("chosen_unavailable", name, None)
         if not opt.assessment.safe:
             if action is analysis.choice:
-                return f"All risky; {action.name} leaves the most room."
+                return ("chosen_least_risky", name, None)
             if opt.assessment.reason in said:
-                return f"So {action.name}, although unsafe."
-            return f"So {action.name}, although {opt.assessment.reason}."
-        return f"So {action.name}."
+                return ("chosen_unsafe_again", name, None)
+            return ("chosen_unsafe", {**name, "reason": opt.assessment.reason}, None)
+        return ("chosen", name, None)
+
+
+_Verdict = tuple[str, Mapping[str, object], str | None]
+"""A verdict's kind, the values its wording needs, and the reason it gives (if any)."""
+
+_WORDS: dict[str, dict[str, str]] = {
+    "full": {
+        "faster_safe": "Accelerating keeps a safe gap.",
+        "top_speed_safe": "I am at my top speed, and keeping it is safe.",
+        "faster_outruns_sight": (
+            "Accelerating would leave me unable to slow down within my {view:.0f} m view; "
+            "keeping my speed is safe."
+        ),
+        "faster_headway": (
+            "Accelerating would cut my headway below {headway}; keeping my speed is safe."
+        ),
+        "idle_unsafe": "Keeping my speed is unsafe{because}",
+        "top_speed_headway": "Keeping my top speed would cut my headway below {headway}",
+        "no_headway": "Neither accelerating nor keeping my speed leaves a {headway} headway",
+        "then_slower_unsafe": "{first}; even slowing down is unsafe{because}.",
+        "then_slow_down": "{first}, so staying in my lane means slowing down.",
+        "change_impossible": "Changing {side} is not possible now.",
+        "change_unsafe": "Changing {side} is unsafe{because}.",
+        "change_wait": "Changing {side} must wait until my current lane change ends.",
+        "change_unblocks": (
+            "Changing {side} is possible, and lane {target} allows {prospect:.1f} m/s."
+        ),
+        "change_risky": "Changing {side} is risky{because}.",
+        "change_gains": (
+            "Changing {side} is safe and lane {target} allows {prospect:.1f} m/s "
+            "against {here:.1f} m/s here."
+        ),
+        "change_gains_little": "Changing {side} is safe but gains too little.",
+        "chosen_unavailable": "{name} is not available, yet I choose it.",
+        "chosen_least_risky": "Every option is risky; {verb} leaves the most room, so I do.",
+        "chosen_unsafe_again": "So I {verb}, although that is unsafe.",
+        "chosen_unsafe": "So I {verb}, although {reason}.",
+        "chosen": "So I {verb}.",
+    },
+    "compact": {
+        "faster_safe": "FASTER: keeps a safe gap.",
+        "top_speed_safe": "Top speed; IDLE: safe.",
+        "faster_outruns_sight": (
+            "FASTER: could not slow down within my {view:.0f} m view. IDLE: safe."
+        ),
+        "faster_headway": "FASTER: headway under {headway}. IDLE: safe.",
+        "idle_unsafe": "IDLE: unsafe{because}",
+        "top_speed_headway": "IDLE at top speed: headway under {headway}",
+        "no_headway": "FASTER, IDLE: headway under {headway}",
+        "then_slower_unsafe": "{first}. SLOWER: unsafe{because}.",
+        "then_slow_down": "{first}; staying means SLOWER.",
+        "change_impossible": "{label}: not possible now.",
+        "change_unsafe": "{label}: unsafe{because}.",
+        "change_wait": "{label}: wait until my lane change ends.",
+        "change_unblocks": "{label}: possible, lane {target} allows {prospect:.1f} m/s.",
+        "change_risky": "{label}: risky{because}.",
+        "change_gains": (
+            "{label}: safe, lane {target} allows {prospect:.1f} against {here:.1f} m/s."
+        ),
+        "change_gains_little": "{label}: safe, gains too little.",
+        "chosen_unavailable": "{name} is not available, yet I choose it.",
+        "chosen_least_risky": "All risky; {name} leaves the most room.",
+        "chosen_unsafe_again": "So {name}, although unsafe.",
+        "chosen_unsafe": "So {name}, although {reason}.",
+        "chosen": "So {name}.",
+    },
+}
+"""How each verdict is said in each reasoning style."""
+
+
+def _because(reason: str, said: set[str], compact: bool) -> str:
+    """The reason the first time it is given, a back-reference to it after."""
+    if reason in said:
+        return ", same reason" if compact else " for the same reason"
+    said.add(reason)
+    return f", {reason}" if compact else f": {reason}"
