@@ -91,3 +91,20 @@ def test_install_is_idempotent_and_keeps_the_road() -> None:
         assert type(road).__mro__[2].__name__ == "Road"
     finally:
         env.close()
+
+
+def test_a_fast_road_survives_pickling() -> None:
+    import pickle
+
+    env = HighwayEnvironment("lane-4-density-2")
+    try:
+        env.reset(5)
+        road = env._env.unwrapped.road
+        copy = pickle.loads(pickle.dumps(road))
+        assert type(copy) is type(road)
+        assert np.array_equal(
+            np.array([v.position for v in copy.vehicles]),
+            np.array([v.position for v in road.vehicles]),
+        )
+    finally:
+        env.close()

@@ -62,10 +62,27 @@ def install_fast_road(env: Any) -> bool:
 
     if not issubclass(base, Road):
         return False
-    if base not in _FAST_CLASS:
-        _FAST_CLASS[base] = type(f"Fast{base.__name__}", (_FastRoadMixin, base), {})
-    road.__class__ = _FAST_CLASS[base]
+    road.__class__ = _fast_class(base)
     return True
+
+
+def _fast_class(base: type) -> type:
+    """The fast subclass of a `Road` class, made once; ``FastRoad`` for `Road` itself."""
+    if base not in _FAST_CLASS:
+        name = f"Fast{base.__name__}"
+        cls = type(name, (_FastRoadMixin, base), {"__module__": __name__, "__qualname__": name})
+        _FAST_CLASS[base] = cls
+        globals().setdefault(name, cls)  # so that pickle finds it by name
+    return _FAST_CLASS[base]
+
+
+def __getattr__(name: str) -> Any:
+    # Unpickling a fast road in a fresh process looks its class up here first.
+    if name == "FastRoad":
+        from highway_env.road.road import Road
+
+        return _fast_class(Road)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 class _FastRoadMixin:
