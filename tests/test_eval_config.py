@@ -201,8 +201,14 @@ def test_fast_path_and_safety_reach_the_agent() -> None:
     agent = spec.build()
     assert isinstance(agent, DriverAgent)
     assert agent.fast_path is not None and agent.fast_path.min_score == 0.97
-    assert agent.safety is not None
+    assert agent.safety is not None and not agent.safety.strict
     assert spec.info().fingerprint != plain.info().fingerprint
+
+    strict = plain.model_copy(update={"safety": "strict"})
+    agent = strict.build()
+    assert isinstance(agent, DriverAgent)
+    assert agent.safety is not None and agent.safety.strict
+    assert strict.info().fingerprint not in (spec.info().fingerprint, plain.info().fingerprint)
 
     tuned = parse_config(
         {

@@ -140,3 +140,35 @@ def test_vetoes_become_corrections():
         assert exp.action is step.decision.action and exp.action is not Action.FASTER
         assert exp.kind is ExperienceKind.CORRECTION and exp.provenance.frame == step.step
         assert exp.reasoning.rstrip().endswith(f"Final decision: {exp.action.value}")
+
+
+def test_strict_guard_vetoes_a_plainly_safe_but_close_action():
+    from dilu.reflect.teacher import TeacherDriver
+
+    scene = _scene([_car(1, 1, 140.0, 22.0)])  # 40 m ahead, 3 m/s slower
+    teacher = TeacherDriver()
+    assert teacher.assess(scene, Action.FASTER).safe
+    assert "headway" in (teacher.caution(scene, Action.FASTER) or "")
+    assert SafetyGuard().review(scene, Action.FASTER) is None
+    veto = SafetyGuard(strict=True).review(scene, Action.FASTER)
+    assert veto is not None and veto.proposed is Action.FASTER
+    assert veto.replacement is teacher.decide(scene).action
+    assert "headway" in veto.reason
+
+
+def test_strict_guard_leaves_the_teachers_own_choice_and_slowing_alone():
+    from dilu.reflect.teacher import TeacherDriver
+
+    scene = _scene([_car(1, 1, 140.0, 22.0)])
+    teacher = TeacherDriver()
+    strict = SafetyGuard(strict=True)
+    assert strict.review(scene, teacher.decide(scene).action) is None
+    assert teacher.caution(scene, Action.SLOWER) is None
+    assert strict.review(scene, Action.SLOWER) is None
+    # Far from everyone, every speed keeps its margins.
+    open_road = _scene([_car(1, 1, 400.0, 25.0)])
+    assert strict.review(open_road, Action.IDLE) is None
+    # A plainly unsafe action is vetoed as before, with the plain reason.
+    close = _scene([_car(1, 1, 118.0, 12.0)])
+    veto = strict.review(close, Action.FASTER)
+    assert veto is not None and veto.reason == SafetyGuard().review(close, Action.FASTER).reason

@@ -33,22 +33,39 @@ class SafetyGuard:
     largest gap). The guard only vetoes: an action that passes is left alone, so the
     LLM still drives.
 
+    With ``strict=True`` it also vetoes a plainly safe action that falls short of the
+    teacher's own margins (`TeacherDriver.caution`: a headway under the teacher's for
+    FASTER or IDLE, a gap another vehicle might take for a lane change) when the
+    teacher would choose something else; the replacement is then the teacher's choice.
+    Plainly safe actions can still lead, a second later, to a scene where no action is
+    safe; the stricter guard keeps the ego out of more of those.
+
     Args:
         judge: the rule-based driver whose `assess` decides; defaults to `TeacherDriver()`.
+        strict: also veto actions the teacher finds safe but too close for comfort.
     """
 
-    def __init__(self, judge: TeacherDriver | None = None) -> None:
+    def __init__(self, judge: TeacherDriver | None = None, *, strict: bool = False) -> None:
         if judge is None:
             from dilu.reflect.teacher import TeacherDriver
 
             judge = TeacherDriver()
         self.judge = judge
+        self.strict = strict
 
     def review(self, scene: Scene, action: Action) -> Veto | None:
         """Return a veto if ``action`` is unsafe in ``scene``, else ``None``."""
         verdict = self.judge.assess(scene, action)
         if verdict.safe:
-            return None
+            if not self.strict:
+                return None
+            reason = self.judge.caution(scene, action)
+            if reason is None:
+                return None
+            preferred = self.judge.decide(scene).action
+            if preferred == action:
+                return None
+            return Veto(proposed=action, replacement=preferred, reason=reason)
         preferred = self.judge.decide(scene).action
         if preferred != action and self.judge.assess(scene, preferred).safe:
             return Veto(proposed=action, replacement=preferred, reason=verdict.reason)

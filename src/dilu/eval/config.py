@@ -24,6 +24,7 @@ from dilu.errors import ConfigError
 from dilu.eval.memory import SEED_MEMORY, memory_subset
 from dilu.eval.report import AgentInfo, Detail, fingerprint
 from dilu.fast_path import FastPath
+from dilu.safety import SafetyGuard
 from dilu.types import ExperienceKind
 
 if TYPE_CHECKING:
@@ -235,7 +236,8 @@ class AgentSpec(_Spec):
             (`dilu.FastPath`); ``true`` uses its defaults, a table sets ``min_score``
             and ``min_agree``. Needs a memory.
         safety: veto plainly unsafe actions with the teacher's physics check
-            (`dilu.SafetyGuard`) before they run.
+            (`dilu.SafetyGuard`) before they run; ``"strict"`` also vetoes safe actions
+            that fall short of the teacher's own margins (``SafetyGuard(strict=True)``).
         model_path: the RL agent's saved model (``.zip``).
     """
 
@@ -250,7 +252,7 @@ class AgentSpec(_Spec):
     risk_facts: bool = False
     description: DescriptionStyle = "full"
     fast_path: bool | FastPath = False
-    safety: bool = False
+    safety: bool | Literal["strict"] = False
     model_path: str | None = None
 
     @model_validator(mode="after")
@@ -387,7 +389,7 @@ class AgentSpec(_Spec):
             memory,
             few_shot=0 if memory is None else self.shots,
             fast_path=self.fast_path,
-            safety=self.safety,
+            safety=SafetyGuard(strict=True) if self.safety == "strict" else self.safety,
             name=self.name,
             **prompt_options(
                 self.description, risk_facts=self.risk_facts, intention=self.intention

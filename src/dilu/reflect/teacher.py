@@ -343,6 +343,38 @@ class TeacherDriver(Policy):
             )
         return self._assess(self._expected(scene), action)
 
+    def caution(self, scene: Scene, action: Action) -> str | None:
+        """Why a plainly safe ``action`` still falls short of the teacher's own margins.
+
+        For FASTER and IDLE: the gap to the vehicle ahead would drop below the teacher's
+        comfortable gap (``comfort_gap_m`` plus ``time_headway_s`` of speed, more when
+        closing) while holding that speed, or accelerating would outrun its view. For a
+        lane change: another vehicle might take the same gap. ``None`` when the action
+        meets them, or is SLOWER (the way out, judged by `assess` alone). Actions that
+        `assess` finds plainly unsafe are not its business: it returns ``None`` for them.
+        """
+        action = Action(action)
+        if action is Action.SLOWER or action not in scene.available_actions:
+            return None
+        analysis = self._analyse(scene)
+        opt = analysis.options.get(action)
+        if opt is None or not opt.assessment.safe:
+            return None
+        headway = f"{self.time_headway_s:g} s"
+        if action in _LANE_CHANGES:
+            if opt.caution is not None and not opt.caution.safe:
+                return f"another vehicle might take the same gap: {opt.caution.reason}"
+            return None
+        if action is Action.FASTER and analysis.sight_limited:
+            return (
+                f"accelerating would leave me unable to slow down within my "
+                f"{self.perception_distance:.0f} m view"
+            )
+        if not opt.comfortable:
+            verb = "accelerating" if action is Action.FASTER else "keeping my speed"
+            return f"{verb} would cut my headway below {headway}"
+        return None
+
     def explain(self, scene: Scene, action: Action) -> str:
         """Step-by-step reasoning for taking ``action`` in ``scene``, in the DiLu style.
 
