@@ -242,15 +242,18 @@ def test_options_left_off_keep_old_fingerprints() -> None:
     assert spec.info().fingerprint == fingerprint(data)
 
 
-def test_embedded_prompt_cache_option_is_fingerprinted_only_when_set() -> None:
+def test_embedded_cache_and_attention_options_are_fingerprinted_only_when_set() -> None:
     from dilu.eval.report import fingerprint
 
     plain = AgentSpec(name="a", kind="dilu", memory="seed", llm=EmbeddedLLMSpec(n_threads=1))
     data = plain.model_dump(mode="json")
-    del data["fast_path"], data["safety"], data["description"], data["llm"]["prompt_cache_mib"]
+    del data["fast_path"], data["safety"], data["description"]
+    del data["llm"]["prompt_cache_mib"], data["llm"]["flash_attn"]
     assert plain.info().fingerprint == fingerprint(data)
     live_only = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, prompt_cache_mib=0)})
     assert live_only.info().fingerprint != plain.info().fingerprint
+    flash = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, flash_attn=True)})
+    assert flash.info().fingerprint not in (plain.info().fingerprint, live_only.info().fingerprint)
     with pytest.raises(ValueError, match="prompt_cache_mib"):
         EmbeddedLLMSpec(prompt_cache_mib=-1)
 
@@ -277,3 +280,20 @@ def test_compact_description_reaches_the_agent() -> None:
                 "agents": [{"name": "a", "kind": "dilu", "llm": SCRIPTED, "description": "short"}],
             }
         )
+
+
+def test_embedded_spec_passes_its_options_to_the_client(monkeypatch: pytest.MonkeyPatch) -> None:
+    import dilu.llm.llama_cpp as llama_cpp
+
+    seen: dict[str, object] = {}
+
+    class Recorder:
+        def __init__(self, model: object = None, **kwargs: object) -> None:
+            seen.update(kwargs, model=model)
+
+    monkeypatch.setattr(llama_cpp, "LlamaCppClient", Recorder)
+    EmbeddedLLMSpec(n_threads=1, flash_attn=True, prompt_cache_mib=64).build()
+    assert seen["flash_attn"] is True and seen["prompt_cache_mib"] == 64
+    seen.clear()
+    EmbeddedLLMSpec(n_threads=1).build()
+    assert "flash_attn" not in seen and "prompt_cache_mib" not in seen

@@ -77,6 +77,8 @@ class EmbeddedLLMSpec(_Spec):
         n_threads: CPU threads for the model; ``None`` is all cores.
         prompt_cache_mib: RAM for earlier prompts' KV states (`LlamaCppClient`);
             ``None`` is the client's default, ``0`` keeps only the live cache.
+        flash_attn: llama.cpp's flash attention (`LlamaCppClient`); ``None`` is the
+            client's default (off).
     """
 
     kind: Literal["embedded"] = "embedded"
@@ -85,6 +87,7 @@ class EmbeddedLLMSpec(_Spec):
     max_tokens: int | None = Field(None, ge=1)
     n_threads: int | None = Field(None, ge=1)
     prompt_cache_mib: float | None = Field(None, ge=0)
+    flash_attn: bool | None = None
 
     def build(self) -> LLMClient:
         """Load the model."""
@@ -95,6 +98,8 @@ class EmbeddedLLMSpec(_Spec):
             kwargs["max_tokens"] = self.max_tokens
         if self.prompt_cache_mib is not None:
             kwargs["prompt_cache_mib"] = self.prompt_cache_mib
+        if self.flash_attn is not None:
+            kwargs["flash_attn"] = self.flash_attn
         return LlamaCppClient(self.model_path, **kwargs)
 
     def label(self) -> str:
@@ -330,8 +335,10 @@ class AgentSpec(_Spec):
         if data["description"] == "full":
             del data["description"]
         llm = data.get("llm")
-        if isinstance(llm, dict) and llm.get("prompt_cache_mib", 0) is None:
-            del llm["prompt_cache_mib"]
+        if isinstance(llm, dict):
+            for option in ("prompt_cache_mib", "flash_attn"):
+                if option in llm and llm[option] is None:
+                    del llm[option]
         return data
 
     def check(self) -> None:
