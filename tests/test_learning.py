@@ -767,3 +767,31 @@ def test_cli_teacher_reflector_writes_in_the_description_style(
     reflector = build_reflector(args, ScriptedLLM.always(1))
     assert isinstance(reflector, TeacherReflector)
     assert reflector.teacher.reasoning == style
+
+
+# ------------------------------------------------------------ safety vetoes
+
+
+def test_vetoes_become_correction_memories(tmp_path: Path) -> None:
+    from dilu.safety import SafetyGuard
+
+    llm = ScriptedLLM(lambda m, s: "Faster is better.\nFinal decision: 3", model="reckless")
+    memory = FaissMemoryStore(path=tmp_path / "memory")
+    agent = DriverAgent(llm, memory, safety=SafetyGuard())
+    env = TinyEnvironment(decisions=10)
+    report = learn(agent, env, [0, 1, 2], reflect=False, keep_success=False)
+    added = [a for e in report.episodes for a in e.added]
+    assert added, "a driver that always speeds up was expected to be vetoed"
+    assert {a.kind for a in added} == {ExperienceKind.CORRECTION}
+    stored = list(memory)
+    assert len(stored) == len(added) <= sum(e.decisions for e in report.episodes)
+    for exp in stored:
+        assert exp.provenance.source == "safety-veto"
+        assert exp.action is not Action.FASTER
+        assert exp.lesson and exp.lesson.startswith("Do not FASTER")
+
+    # With keep_vetoes=False the same episodes keep nothing.
+    other = FaissMemoryStore(path=tmp_path / "other")
+    plain = DriverAgent(llm, other, safety=SafetyGuard())
+    learn(plain, env, [0, 1, 2], reflect=False, keep_success=False, keep_vetoes=False)
+    assert len(other) == 0

@@ -195,11 +195,14 @@ def learn(
     on_episode: Callable[[LearningEpisode], None] | None = None,
     on_step: StepCallback | None = None,
     keep_episodes: bool = True,
+    keep_vetoes: bool = True,
 ) -> LearningReport:
     """Drive one episode per seed and turn each into memories.
 
     A clean episode gives success memories (``success`` picks the frames); a crashed
-    one gives the corrections of ``agent.reflector``. Each candidate passes
+    one gives the corrections of ``agent.reflector``; with a safety guard on the agent,
+    every vetoed decision also gives a correction (`dilu.safety.veto_corrections`: the
+    scene, the guard's replacement and the teacher's reasoning for it). Each candidate passes
     ``approve`` (when given) and is then stored, in the agent's memory (live) or in
     ``staged``. With ``out_dir`` the run is logged and resumable: rerunning with the
     same folder skips the seeds already done. The stores must persist on ``save()``
@@ -222,6 +225,7 @@ def learn(
         on_step: called with each step record as the episode runs.
         keep_episodes: with ``out_dir``, also write each episode's full record (every
             decision, prompt and answer) to ``episodes/seed-<seed>.json`` there.
+        keep_vetoes: store the guard's vetoes as corrections (when ``agent.safety`` is set).
 
     Returns:
         The report of every episode, including those of earlier runs into ``out_dir``.
@@ -258,7 +262,9 @@ def learn(
                 continue
             started = time.perf_counter()
             result = agent.run_episode(env, seed, max_steps=max_steps, on_step=on_step)
-            entry, candidates = _candidates(agent, result, seed, run_id, reflect, sampler, mode)
+            entry, candidates = _candidates(
+                agent, result, seed, run_id, reflect, sampler, mode, keep_vetoes
+            )
             stored = _screen(candidates, result, approve, entry)
             entry.wall_seconds = time.perf_counter() - started
             if log is not None:
@@ -323,6 +329,7 @@ def _candidates(
     reflect: bool,
     sampler: SuccessSampler | None,
     mode: LearningMode,
+    keep_vetoes: bool = True,
 ) -> tuple[LearningEpisode, list[Experience]]:
     entry = LearningEpisode(
         seed=seed,
@@ -348,6 +355,10 @@ def _candidates(
         sample = sampler.sample(result, model=agent.llm.model_name)
         entry.rejected.extend(sample.rejected)
         found.extend(sample.experiences)
+    if keep_vetoes and agent.safety is not None and result.outcome is not EpisodeOutcome.ERROR:
+        from dilu.safety import veto_corrections
+
+        found.extend(veto_corrections(result, agent.safety.judge))
     with_ids = [
         e.model_copy(update={"id": experience_id(run_id, seed, e.kind, e.provenance.frame, n)})
         for n, e in enumerate(found)

@@ -116,6 +116,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "keep the text the agent read, and the teacher reflector writes its corrections "
         "in its compact reasoning style",
     )
+    p.add_argument(
+        "--safety",
+        nargs="?",
+        const="plain",
+        choices=["plain", "strict"],
+        default=None,
+        help="drive behind the safety guard (strict: SafetyGuard(strict=True)) and keep each "
+        "veto as a correction memory: the scene, the guard's replacement, the teacher's reasons",
+    )
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
     p.add_argument(
         "--out",
@@ -208,6 +217,17 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     )
 
 
+def _build_guard(args: argparse.Namespace) -> Any:
+    """The safety guard ``--safety`` asks for, its reasons in the run's reasoning style."""
+    if args.safety is None:
+        return None
+    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
+    from dilu.safety import SafetyGuard
+
+    style: ReasoningStyle = "compact" if args.description == "compact" else "full"
+    return SafetyGuard(TeacherDriver(reasoning=style), strict=args.safety == "strict")
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``dilu learn``."""
     from dilu.agent import DriverAgent
@@ -255,6 +275,7 @@ def run(args: argparse.Namespace) -> int:
         memory,
         reflector=build_reflector(args, llm),
         few_shot=args.few_shot,
+        safety=_build_guard(args),
         **prompt_options(args.description),
     )
     config: dict[str, Any] = {
@@ -270,6 +291,7 @@ def run(args: argparse.Namespace) -> int:
         "reflector": args.reflector,
         "lookback": args.lookback,
         "teacher_check": args.teacher_check,
+        "safety": args.safety,
         "success": sampler.model_dump() if sampler is not None else None,
         "agent": agent.name,
         "llm": {**llm_description(args), "threads": args.llm_threads},
