@@ -148,7 +148,9 @@ def test_strict_guard_vetoes_a_plainly_safe_but_close_action():
     scene = _scene([_car(1, 1, 140.0, 22.0)])  # 40 m ahead, 3 m/s slower
     teacher = TeacherDriver()
     assert teacher.assess(scene, Action.FASTER).safe
-    assert "headway" in (teacher.caution(scene, Action.FASTER) or "")
+    caution = teacher.caution(scene, Action.FASTER)
+    assert caution is not None and "headway" in caution.reason
+    assert caution.instead is teacher.decide(scene).action
     assert SafetyGuard().review(scene, Action.FASTER) is None
     veto = SafetyGuard(strict=True).review(scene, Action.FASTER)
     assert veto is not None and veto.proposed is Action.FASTER

@@ -59,13 +59,10 @@ class SafetyGuard:
         if verdict.safe:
             if not self.strict:
                 return None
-            reason = self.judge.caution(scene, action)
-            if reason is None:
+            caution = self.judge.caution(scene, action)
+            if caution is None or caution.instead == action:
                 return None
-            preferred = self.judge.decide(scene).action
-            if preferred == action:
-                return None
-            return Veto(proposed=action, replacement=preferred, reason=reason)
+            return Veto(proposed=action, replacement=caution.instead, reason=caution.reason)
         preferred = self.judge.decide(scene).action
         if preferred != action and self.judge.assess(scene, preferred).safe:
             return Veto(proposed=action, replacement=preferred, reason=verdict.reason)

@@ -36,7 +36,7 @@ from dilu.reflect.forecast import (
 )
 from dilu.types import Action, Decision, DecisionPath, DecodeStatus, Scene
 
-__all__ = ["ReasoningStyle", "SafetyAssessment", "TeacherDriver"]
+__all__ = ["Caution", "ReasoningStyle", "SafetyAssessment", "TeacherDriver"]
 
 ReasoningStyle = Literal["full", "compact"]
 """How the teacher words its reasoning: full sentences, or one terse line per option."""
@@ -81,6 +81,20 @@ class SafetyAssessment(BaseModel):
     min_gap_m: float | None = None
     min_ttc_s: float | None = None
     vehicle_id: int | None = None
+
+
+class Caution(BaseModel):
+    """A plainly safe action that falls short of the teacher's margins (`TeacherDriver.caution`).
+
+    Attributes:
+        reason: what falls short, in one short clause.
+        instead: the teacher's own choice in the same scene.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    reason: str
+    instead: Action
 
 
 @dataclass(frozen=True)
@@ -343,7 +357,7 @@ class TeacherDriver(Policy):
             )
         return self._assess(self._expected(scene), action)
 
-    def caution(self, scene: Scene, action: Action) -> str | None:
+    def caution(self, scene: Scene, action: Action) -> Caution | None:
         """Why a plainly safe ``action`` still falls short of the teacher's own margins.
 
         For FASTER and IDLE: the gap to the vehicle ahead would drop below the teacher's
@@ -352,6 +366,7 @@ class TeacherDriver(Policy):
         lane change: another vehicle might take the same gap. ``None`` when the action
         meets them, or is SLOWER (the way out, judged by `assess` alone). Actions that
         `assess` finds plainly unsafe are not its business: it returns ``None`` for them.
+        The answer also names what the teacher would do instead (from the same analysis).
         """
         action = Action(action)
         if action is Action.SLOWER or action not in scene.available_actions:
@@ -360,20 +375,19 @@ class TeacherDriver(Policy):
         opt = analysis.options.get(action)
         if opt is None or not opt.assessment.safe:
             return None
-        headway = f"{self.time_headway_s:g} s"
+        reason = None
         if action in _LANE_CHANGES:
             if opt.caution is not None and not opt.caution.safe:
-                return f"another vehicle might take the same gap: {opt.caution.reason}"
-            return None
-        if action is Action.FASTER and analysis.sight_limited:
-            return (
-                f"accelerating would leave me unable to slow down within my "
+                reason = f"another vehicle might take the same gap: {opt.caution.reason}"
+        elif action is Action.FASTER and analysis.sight_limited:
+            reason = (
+                "accelerating would leave me unable to slow down within my "
                 f"{self.perception_distance:.0f} m view"
             )
-        if not opt.comfortable:
+        elif not opt.comfortable:
             verb = "accelerating" if action is Action.FASTER else "keeping my speed"
-            return f"{verb} would cut my headway below {headway}"
-        return None
+            reason = f"{verb} would cut my headway below {self.time_headway_s:g} s"
+        return None if reason is None else Caution(reason=reason, instead=analysis.choice)
 
     def explain(self, scene: Scene, action: Action) -> str:
         """Step-by-step reasoning for taking ``action`` in ``scene``, in the DiLu style.
