@@ -329,7 +329,7 @@ def _candidates(
     reflect: bool,
     sampler: SuccessSampler | None,
     mode: LearningMode,
-    keep_vetoes: bool = True,
+    keep_vetoes: bool,
 ) -> tuple[LearningEpisode, list[Experience]]:
     entry = LearningEpisode(
         seed=seed,

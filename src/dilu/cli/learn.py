@@ -201,13 +201,12 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     """The reflector ``--reflector`` names."""
     if args.reflector == "none":
         return None
-    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
+    from dilu.reflect.teacher import TeacherDriver
 
     if args.reflector == "teacher":
         from dilu.reflect.teacher_reflector import TeacherReflector
 
-        style: ReasoningStyle = "compact" if args.description == "compact" else "full"
-        return TeacherReflector(TeacherDriver(reasoning=style), lookback=args.lookback)
+        return TeacherReflector(_styled_teacher(args), lookback=args.lookback)
     from dilu.reflect.llm import LLMReflector
 
     return LLMReflector(
@@ -217,15 +216,21 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     )
 
 
+def _styled_teacher(args: argparse.Namespace) -> Any:
+    """A `TeacherDriver` that writes in the run's reasoning style (compact with --compact)."""
+    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
+
+    style: ReasoningStyle = "compact" if args.description == "compact" else "full"
+    return TeacherDriver(reasoning=style)
+
+
 def _build_guard(args: argparse.Namespace) -> Any:
     """The safety guard ``--safety`` asks for, its reasons in the run's reasoning style."""
     if args.safety is None:
         return None
-    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
     from dilu.safety import SafetyGuard
 
-    style: ReasoningStyle = "compact" if args.description == "compact" else "full"
-    return SafetyGuard(TeacherDriver(reasoning=style), strict=args.safety == "strict")
+    return SafetyGuard(_styled_teacher(args), strict=args.safety == "strict")
 
 
 def run(args: argparse.Namespace) -> int:
