@@ -42,6 +42,8 @@ from dilu.memory.base import Embedder
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.prompt import prompt_options
+from dilu.reflect.teacher import TeacherDriver
+from dilu.safety import SafetyGuard
 from dilu.types import Completion, GenerationSettings, Message, Scene, StepRecord
 
 sys.path.insert(0, str(Path(__file__).parent))
@@ -130,6 +132,12 @@ def main(argv=None):
         help="PromptBuilder shot_order",
     )
     ap.add_argument("--flash-attn", action="store_true", help="LlamaCppClient flash_attn=True")
+    ap.add_argument(
+        "--sticky-margin",
+        type=float,
+        default=None,
+        help="DriverAgent sticky_margin: keep the previous prompt's examples within this margin",
+    )
     ap.add_argument("--skip-text", action="store_true", help="skip the text-embedder pass")
     ap.add_argument("--out", type=Path, default=Path("/tmp/logs/decision_latency.json"))
     ap.add_argument("--memory-cache", type=Path, default=None, help="JSONL of teacher memories")
@@ -154,6 +162,7 @@ def main(argv=None):
         llm,
         memory,
         few_shot=args.few_shot,
+        sticky_margin=args.sticky_margin,
         **prompt_options(args.description, shot_order=args.shot_order),
     )
     env = HighwayEnvironment(SETTING)
@@ -161,7 +170,7 @@ def main(argv=None):
         f"{len(experiences)} memories, model {llm.model_name}, threads {embedded.n_threads}, "
         f"{args.description} description, {args.reasoning} reasoning, "
         f"{args.shot_order} shot order, prompt store {embedded.prompt_cache_mib:g} MiB, "
-        f"flash attention {args.flash_attn}"
+        f"flash attention {args.flash_attn}, sticky margin {args.sticky_margin}"
     )
 
     per_decision = []
@@ -271,6 +280,11 @@ def main(argv=None):
     cache_info = embedded.prompt_cache_info
     embedded.close()
 
+    # How the choices compare with the teacher's and with its safety test.
+    teacher, guard = TeacherDriver(), SafetyGuard()
+    as_teacher = sum(teacher.decide(r.scene).action is r.decision.action for r in records)
+    guard_safe = sum(guard.review(r.scene, r.decision.action) is None for r in records)
+
     statuses = Counter(p["status"] for p in per_decision)
     n = len(per_decision)
     summary = {
@@ -280,6 +294,9 @@ def main(argv=None):
         "episodes": episodes,
         "statuses": dict(statuses),
         "fallback_rate": statuses.get("fallback", 0) / n if n else None,
+        "sticky_margin": args.sticky_margin,
+        "as_teacher": as_teacher,
+        "guard_safe": guard_safe,
         "prompt_cache": dataclasses.asdict(cache_info),
         "wall_s": time.perf_counter() - t0,
     }
@@ -296,6 +313,10 @@ def main(argv=None):
     )
 
     print(f"\n{n} decisions, {llm.model_name}, {embedded.n_threads} threads, {dict(statuses)}")
+    print(
+        f"choices: {as_teacher} of {n} the teacher's, {guard_safe} of {n} pass the safety "
+        "guard's test"
+    )
     print("\n| stage (scene embedder) | median | p95 |\n|---|---|---|")
     for key in ("describe", "embed", "recall", "prompt", "llm_prompt", "llm_generate", "decode"):
         print(row(key, [p[key] for p in per_decision]))

@@ -226,3 +226,67 @@ def test_compact_prompt_options_on_the_real_descriptor():
     assert prompt_options()["redescribe_examples"] is False
     with pytest.raises(ConfigError, match="description must be 'full' or 'compact'"):
         prompt_options("tiny")
+
+
+class ScriptedRecalls(MemoryStore):
+    """Answers each search with the next of a list of (id, score) rankings."""
+
+    def __init__(self, rankings):
+        self.rankings = list(rankings)
+        self.asked: list[int] = []
+        self.exps = {
+            i: Experience(
+                id=i,
+                key=i,
+                scenario=f"scene {i}",
+                reasoning=f"Example {i}.\nFinal decision: 1",
+                action=Action.IDLE,
+                kind=ExperienceKind.SEED,
+                provenance=Provenance(source="seed"),
+            )
+            for ranking in self.rankings
+            for i, _ in ranking
+        }
+
+    def add(self, experiences):
+        raise NotImplementedError("read-only test store")
+
+    def search(self, key, k, *, scene=None, min_score=None):
+        self.asked.append(k)
+        ranking = self.rankings.pop(0)
+        return [Recall(experience=self.exps[i], score=s) for i, s in ranking][:k]
+
+    def __iter__(self):
+        return iter(self.exps.values())
+
+    def __len__(self):
+        return len(self.exps)
+
+
+def test_sticky_margin_keeps_earlier_examples_that_are_nearly_as_similar():
+    first = [("a", 0.9), ("b", 0.8), ("c", 0.79), ("d", 0.5)]
+    second = [("c", 0.9), ("d", 0.85), ("a", 0.83), ("b", 0.6)]
+    scene = TinyEnvironment().reset(0)
+
+    plain = _agent(ScriptedLLM.always(1), ScriptedRecalls([first, second]), few_shot=2)
+    assert [plain.decide(scene).recalled_ids for _ in range(2)] == [["a", "b"], ["c", "d"]]
+
+    mem = ScriptedRecalls([first, second, second])
+    sticky = _agent(ScriptedLLM.always(1), mem, few_shot=2, sticky_margin=0.05)
+    assert sticky.decide(scene).recalled_ids == ["a", "b"]
+    # "a" scores 0.83, within 0.05 of the 2nd best (0.85): kept; "b" (0.6) is not.
+    second_decision = sticky.decide(scene)
+    assert second_decision.recalled_ids == ["c", "a"]
+    assert second_decision.recalled_scores == [0.9, 0.83]
+    assert "scene a" in second_decision.prompt[1].content + second_decision.prompt[3].content
+    assert mem.asked == [4, 4]  # twice few_shot candidates
+    # A new episode starts with the nearest ones again.
+    sticky.reset()
+    assert sticky.decide(scene).recalled_ids == ["c", "d"]
+
+
+def test_sticky_margin_must_be_a_similarity_margin():
+    with pytest.raises(ConfigError, match="sticky_margin"):
+        _agent(ScriptedLLM.always(1), sticky_margin=-0.1)
+    with pytest.raises(ConfigError, match="between 0 and 2"):
+        _agent(ScriptedLLM.always(1), sticky_margin=3)

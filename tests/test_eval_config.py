@@ -238,8 +238,20 @@ def test_options_left_off_keep_old_fingerprints() -> None:
     assert "fast_path" in data
     from dilu.eval.report import fingerprint
 
-    del data["fast_path"], data["safety"], data["description"]
+    del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
     assert spec.info().fingerprint == fingerprint(data)
+
+
+def test_sticky_margin_reaches_the_agent_and_its_fingerprint() -> None:
+    spec = AgentSpec(name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]))
+    sticky = spec.model_copy(update={"sticky_margin": 0.05})
+    agent = sticky.build()
+    assert isinstance(agent, DriverAgent) and agent.sticky_margin == 0.05
+    assert sticky.info().fingerprint != spec.info().fingerprint
+    with pytest.raises(ValueError, match="sticky_margin"):
+        AgentSpec(name="t", kind="teacher", sticky_margin=0.05)
+    with pytest.raises(ValueError, match="less than or equal to 2"):
+        AgentSpec(name="d", kind="dilu", sticky_margin=5)
 
 
 def test_embedded_cache_and_attention_options_are_fingerprinted_only_when_set() -> None:
@@ -247,7 +259,7 @@ def test_embedded_cache_and_attention_options_are_fingerprinted_only_when_set() 
 
     plain = AgentSpec(name="a", kind="dilu", memory="seed", llm=EmbeddedLLMSpec(n_threads=1))
     data = plain.model_dump(mode="json")
-    del data["fast_path"], data["safety"], data["description"]
+    del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
     del data["llm"]["prompt_cache_mib"], data["llm"]["flash_attn"]
     assert plain.info().fingerprint == fingerprint(data)
     live_only = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, prompt_cache_mib=0)})

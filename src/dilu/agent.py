@@ -65,6 +65,14 @@ class DriverAgent(Policy):
             ``True`` uses `FastPath()` defaults. Off by default.
         safety: veto plainly unsafe actions with a physics check before they run;
             ``True`` uses `SafetyGuard()` (the teacher's tests). Off by default.
+        sticky_margin: keep the examples of the LLM's previous prompt in this
+            episode while each still scores within this margin of the ``few_shot``-th
+            best recalled experience (cosine similarity; 0.05 is a small step), filling
+            the other places with the best new ones. Consecutive scenes then share
+            their examples more often, so the LLM's cache of the previous prompt covers
+            more of the next one (fewer prompt tokens to process), for a slightly less
+            similar example now and then. Candidates come from the ``2 * few_shot``
+            nearest. ``None`` (default): always the ``few_shot`` nearest.
         redescribe_examples: show each recalled experience that carries its scene
             as ``descriptor`` words it now, instead of the text stored with it, so
             the examples and the question read alike (for example when the
@@ -88,6 +96,7 @@ class DriverAgent(Policy):
         min_recall_score: float | None = None,
         fast_path: FastPath | bool | None = None,
         safety: SafetyGuard | bool | None = None,
+        sticky_margin: float | None = None,
         redescribe_examples: bool = False,
         name: str | None = None,
     ) -> None:
@@ -97,6 +106,11 @@ class DriverAgent(Policy):
             raise ConfigError(
                 f"llm must be an LLMClient, got {type(llm).__name__}; wrap your model in a "
                 "subclass of dilu.LLMClient (see docs/interfaces/llm.md)"
+            )
+        if sticky_margin is not None and not 0.0 <= sticky_margin <= 2.0:
+            raise ConfigError(
+                f"sticky_margin must be a similarity margin between 0 and 2, got "
+                f"{sticky_margin}; 0.05 keeps an earlier example that is nearly as similar"
             )
         if descriptor is None:
             from dilu.describe.highway import HighwayDescriptor
@@ -115,7 +129,9 @@ class DriverAgent(Policy):
         self.min_recall_score = min_recall_score
         self.fast_path = FastPath() if fast_path is True else (fast_path or None)
         self.safety = SafetyGuard() if safety is True else (safety or None)
+        self.sticky_margin = sticky_margin
         self.redescribe_examples = redescribe_examples
+        self._shown: frozenset[str] = frozenset()
         self.name = name or f"dilu-{llm.model_name}-{few_shot if memory else 0}shot"
 
     @property
@@ -126,9 +142,10 @@ class DriverAgent(Policy):
     def recall(self, scene: Scene, key: str) -> list[Recall]:
         """The experiences recalled for a scene, most similar first.
 
-        With the fast path on, at least its ``min_agree`` experiences are recalled.
+        With the fast path on, at least its ``min_agree`` experiences are recalled;
+        with a ``sticky_margin``, twice ``few_shot`` (the candidates for the examples).
         """
-        k = self.few_shot
+        k = self.few_shot * (2 if self.sticky_margin is not None else 1)
         if self.fast_path is not None:
             k = max(k, self.fast_path.min_agree)
         if self.memory is None or k == 0 or len(self.memory) == 0:
@@ -170,11 +187,12 @@ class DriverAgent(Policy):
                     ),
                     started,
                 )
-        recalled = recalled[: self.few_shot]
+        recalled = self._shots(recalled)
 
         t = time.perf_counter()
         messages = self.prompt_builder.build(text, self.examples(recalled))
         timings["prompt"] = time.perf_counter() - t
+        self._shown = frozenset(r.experience.id for r in recalled)
 
         completions: list[Completion] = []
         error: str | None = None
@@ -227,6 +245,21 @@ class DriverAgent(Policy):
             error=error,
         )
         return self._guarded(scene, decision, started)
+
+    def reset(self) -> None:
+        """Start an episode: no examples shown yet (see ``sticky_margin``)."""
+        self._shown = frozenset()
+
+    def _shots(self, recalled: Sequence[Recall]) -> list[Recall]:
+        """The recalled experiences the prompt shows, most similar first."""
+        k = self.few_shot
+        if self.sticky_margin is None or not self._shown or len(recalled) <= k:
+            return list(recalled[:k])
+        bar = recalled[k - 1].score - self.sticky_margin
+        kept = [r for r in recalled if r.experience.id in self._shown and r.score >= bar][:k]
+        taken = {r.experience.id for r in kept}
+        fresh = [r for r in recalled if r.experience.id not in taken][: k - len(kept)]
+        return sorted(kept + fresh, key=lambda r: -r.score)
 
     def examples(self, recalled: Sequence[Recall]) -> list[Experience]:
         """The recalled experiences as the prompt shows them."""

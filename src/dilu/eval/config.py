@@ -243,6 +243,9 @@ class AgentSpec(_Spec):
         safety: veto plainly unsafe actions with the teacher's physics check
             (`dilu.SafetyGuard`) before they run; ``"strict"`` also vetoes safe actions
             that fall short of the teacher's own margins (``SafetyGuard(strict=True)``).
+        sticky_margin: keep the previous prompt's examples while they score within this
+            margin of the ``shots``-th best (`DriverAgent` ``sticky_margin``); fewer
+            prompt tokens to process per decision. ``None`` (default): the nearest.
         model_path: the RL agent's saved model (``.zip``).
     """
 
@@ -258,6 +261,7 @@ class AgentSpec(_Spec):
     description: DescriptionStyle = "full"
     fast_path: bool | FastPath = False
     safety: bool | Literal["strict"] = False
+    sticky_margin: float | None = Field(None, ge=0.0, le=2.0)
     model_path: str | None = None
 
     @model_validator(mode="after")
@@ -278,7 +282,7 @@ class AgentSpec(_Spec):
             return self
         extra = [
             f
-            for f in ("llm", "memory", "memory_size", "memory_kinds")
+            for f in ("llm", "memory", "memory_size", "memory_kinds", "sticky_margin")
             if getattr(self, f) is not None
         ]
         extra += [f for f in ("fast_path", "safety") if getattr(self, f) is not False]
@@ -334,6 +338,8 @@ class AgentSpec(_Spec):
                 del data[option]
         if data["description"] == "full":
             del data["description"]
+        if data["sticky_margin"] is None:
+            del data["sticky_margin"]
         llm = data.get("llm")
         if isinstance(llm, dict):
             for option in ("prompt_cache_mib", "flash_attn"):
@@ -397,6 +403,7 @@ class AgentSpec(_Spec):
             few_shot=0 if memory is None else self.shots,
             fast_path=self.fast_path,
             safety=SafetyGuard(strict=True) if self.safety == "strict" else self.safety,
+            sticky_margin=self.sticky_margin,
             name=self.name,
             **prompt_options(
                 self.description, risk_facts=self.risk_facts, intention=self.intention
