@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import logging
 import time
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -37,7 +37,7 @@ from dilu.types import (
 if TYPE_CHECKING:
     from dilu.envs.base import Environment
 
-__all__ = ["DriverAgent"]
+__all__ = ["DriverAgent", "sticky_shots"]
 
 logger = logging.getLogger(__name__)
 
@@ -252,14 +252,9 @@ class DriverAgent(Policy):
 
     def _shots(self, recalled: Sequence[Recall]) -> list[Recall]:
         """The recalled experiences the prompt shows, most similar first."""
-        k = self.few_shot
-        if self.sticky_margin is None or not self._shown or len(recalled) <= k:
-            return list(recalled[:k])
-        bar = recalled[k - 1].score - self.sticky_margin
-        kept = [r for r in recalled if r.experience.id in self._shown and r.score >= bar][:k]
-        taken = {r.experience.id for r in kept}
-        fresh = [r for r in recalled if r.experience.id not in taken][: k - len(kept)]
-        return sorted(kept + fresh, key=lambda r: -r.score)
+        if self.sticky_margin is None:
+            return list(recalled[: self.few_shot])
+        return sticky_shots(recalled, self._shown, self.few_shot, self.sticky_margin)
 
     def examples(self, recalled: Sequence[Recall]) -> list[Experience]:
         """The recalled experiences as the prompt shows them."""
@@ -305,6 +300,26 @@ class DriverAgent(Policy):
         from dilu.learning import learn
 
         return learn(self, env, seeds, **kwargs)
+
+
+def sticky_shots(
+    recalled: Sequence[Recall], shown: Collection[str], k: int, margin: float
+) -> list[Recall]:
+    """The ``k`` examples to show, keeping those ``shown`` last time that are nearly as similar.
+
+    Of ``recalled`` (most similar first), the experiences whose ids are in ``shown``
+    and whose score is at least the ``k``-th best score minus ``margin`` stay (at
+    most ``k``); the most similar others fill the remaining places. The result is
+    most similar first. With nothing shown yet, or no more than ``k`` recalled, it
+    is the ``k`` most similar. `DriverAgent` ``sticky_margin`` uses this.
+    """
+    if not shown or len(recalled) <= k:
+        return list(recalled[:k])
+    bar = recalled[k - 1].score - margin
+    kept = [r for r in recalled if r.experience.id in shown and r.score >= bar][:k]
+    taken = {r.experience.id for r in kept}
+    fresh = [r for r in recalled if r.experience.id not in taken][: k - len(kept)]
+    return sorted(kept + fresh, key=lambda r: -r.score)
 
 
 def _add_llm_timings(timings: dict[str, float], completions: Sequence[Completion]) -> None:
