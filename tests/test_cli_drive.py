@@ -128,3 +128,45 @@ def test_compact_flag_sends_compact_questions(tmp_path):
     question = decision["prompt"][-1]["content"]
     assert question.startswith("Road: ") and "\nAhead: " in question
     assert "LANE_LEFT and LANE_RIGHT change lane" in decision["prompt"][0]["content"]
+
+
+def test_fast_path_guard_and_sticky_flags_reach_the_agent(tmp_path):
+    with FakeOpenAIServer(reply="Go.\nFinal decision: 3") as server:
+        code = _drive(
+            server,
+            tmp_path,
+            "--seeds",
+            "5838",
+            "--max-steps",
+            "3",
+            "--memory",
+            "seed",
+            "--fast-path-score",
+            "0.01",
+            "--fast-path-agree",
+            "1",
+            "--safety",
+            "strict",
+            "--sticky-margin",
+            "0.05",
+        )
+        asked = server.requests
+    assert code == 0
+    config = json.loads((tmp_path / "config.json").read_text())
+    assert config["fast_path"] == {"min_score": 0.01, "min_agree": 1}
+    assert (config["safety"], config["sticky_margin"]) == ("strict", 0.05)
+    decisions = _decisions(tmp_path)
+    # Every scene is familiar at similarity 0.01: no request reached the server.
+    assert [d["path"] for d in decisions] == ["memory"] * 3 and not asked
+    assert all("safety" in d["timings"] for d in decisions)
+    summary = json.loads((tmp_path / "summary.json").read_text())["episodes"][0]
+    assert summary["fast_path_decisions"] == 3
+    assert summary["vetoes"] == sum(d["vetoed"] for d in decisions)
+
+
+def test_bad_fast_path_rules_are_refused(tmp_path, capsys):
+    with FakeOpenAIServer(reply="Final decision: 1") as server:
+        assert _drive(server, tmp_path, "--fast-path-score", "1.5", "--memory", "seed") == 2
+        assert "--fast-path-score" in capsys.readouterr().err
+        assert _drive(server, tmp_path, "--fast-path") == 2  # _drive passes --memory none
+        assert "needs a memory" in capsys.readouterr().err

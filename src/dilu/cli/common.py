@@ -14,13 +14,17 @@ from dilu.llm.base import LLMClient
 from dilu.memory.base import MemoryStore
 
 __all__ = [
+    "add_fast_safe_arguments",
     "add_llm_arguments",
     "add_memory_arguments",
     "add_setting_arguments",
+    "build_fast_path",
+    "build_guard",
     "build_llm",
     "build_memory",
     "build_setting",
     "llm_description",
+    "styled_teacher",
     "write_json",
 ]
 
@@ -163,6 +167,85 @@ def build_memory(args: argparse.Namespace) -> MemoryStore | None:
             "or pass --memory seed"
         )
     return FaissMemoryStore.open(path)
+
+
+def add_fast_safe_arguments(
+    parser: argparse.ArgumentParser, *, safety_help: str, fast_path: bool = True
+) -> None:
+    """``--safety`` (and, with ``fast_path``, ``--fast-path`` and its rule)."""
+    g = parser.add_argument_group("fast path and safety guard (docs/fast-safe.md)")
+    if fast_path:
+        g.add_argument(
+            "--fast-path",
+            action="store_true",
+            help="act on close, agreeing recalled experiences without asking the LLM "
+            "(FastPath: the 2 most similar at similarity >= 0.97 by default)",
+        )
+        g.add_argument(
+            "--fast-path-score",
+            type=float,
+            default=None,
+            metavar="S",
+            help="the fast path's lowest similarity that counts as familiar (implies --fast-path)",
+        )
+        g.add_argument(
+            "--fast-path-agree",
+            type=int,
+            default=None,
+            metavar="N",
+            help="how many of the most similar experiences must qualify and agree (implies "
+            "--fast-path)",
+        )
+    g.add_argument(
+        "--safety",
+        nargs="?",
+        const="plain",
+        choices=["plain", "strict"],
+        default=None,
+        help=safety_help,
+    )
+
+
+def build_fast_path(args: argparse.Namespace) -> Any:
+    """The `FastPath` the arguments ask for, or ``None``.
+
+    Raises:
+        ConfigError: the rule's values are out of range.
+    """
+    score, agree = args.fast_path_score, args.fast_path_agree
+    if not (args.fast_path or score is not None or agree is not None):
+        return None
+    from pydantic import ValidationError
+
+    from dilu.fast_path import FastPath
+
+    rule = {k: v for k, v in (("min_score", score), ("min_agree", agree)) if v is not None}
+    try:
+        return FastPath(**rule)
+    except ValidationError as exc:
+        problems = "; ".join(
+            f"{'--fast-path-score' if e['loc'][0] == 'min_score' else '--fast-path-agree'} "
+            f"{e['msg'].lower()}"
+            for e in exc.errors()
+        )
+        raise ConfigError(f"bad fast-path rule: {problems}") from None
+
+
+def styled_teacher(args: argparse.Namespace) -> Any:
+    """A `TeacherDriver` that writes in the run's reasoning style (compact with --compact)."""
+    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
+
+    style: ReasoningStyle = "compact" if args.description == "compact" else "full"
+    return TeacherDriver(reasoning=style)
+
+
+def build_guard(args: argparse.Namespace) -> Any:
+    """The safety guard ``--safety`` asks for, its reasons in the run's reasoning style."""
+    if args.safety is None:
+        return None
+    from dilu.safety import SafetyGuard
+
+    return SafetyGuard(styled_teacher(args), strict=args.safety == "strict")
 
 
 def write_json(path: Path, data: Any) -> None:

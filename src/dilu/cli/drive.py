@@ -14,9 +14,12 @@ from typing import Any
 import numpy as np
 
 from dilu.cli.common import (
+    add_fast_safe_arguments,
     add_llm_arguments,
     add_memory_arguments,
     add_setting_arguments,
+    build_fast_path,
+    build_guard,
     build_llm,
     build_memory,
     build_setting,
@@ -25,7 +28,7 @@ from dilu.cli.common import (
 )
 from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS
 from dilu.errors import ConfigError
-from dilu.types import EpisodeResult, StepRecord
+from dilu.types import DecisionPath, EpisodeResult, StepRecord
 from dilu.versions import package_versions
 
 __all__ = ["register"]
@@ -68,6 +71,19 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--quiet", action="store_true", help="print only each episode's result")
     add_llm_arguments(p)
     add_memory_arguments(p)
+    p.add_argument(
+        "--sticky-margin",
+        type=float,
+        default=None,
+        metavar="M",
+        help="keep the previous prompt's examples while they score within M of the "
+        "few-shot-th best (fewer prompt tokens per decision; docs/embedded-llm.md)",
+    )
+    add_fast_safe_arguments(
+        p,
+        safety_help="veto plainly unsafe actions with the teacher's physics check before "
+        "they run (strict: also safe ones short of the teacher's margins)",
+    )
     p.set_defaults(func=run)
 
 
@@ -84,12 +100,22 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"drive-{stamp}"
     out.mkdir(parents=True, exist_ok=True)
 
-    llm = build_llm(args)
+    fast_path = build_fast_path(args)
     memory = build_memory(args)
+    if fast_path is not None and memory is None:
+        raise ConfigError(
+            "--fast-path acts on recalled experiences, so it needs a memory: leave out "
+            "--memory none and --few-shot 0"
+        )
+    guard = build_guard(args)
+    llm = build_llm(args)
     agent = DriverAgent(
         llm,
         memory,
         few_shot=args.few_shot,
+        fast_path=fast_path,
+        safety=guard,
+        sticky_margin=args.sticky_margin,
         **prompt_options(
             args.description,
             risk_facts=args.risk_facts,
@@ -109,6 +135,9 @@ def run(args: argparse.Namespace) -> int:
         "intention": args.intention,
         "risk_facts": args.risk_facts,
         "description": args.description,
+        "fast_path": fast_path.model_dump() if fast_path is not None else None,
+        "safety": args.safety,
+        "sticky_margin": args.sticky_margin,
         "llm": llm_description(args),
         "python": platform.python_version(),
         "versions": package_versions(),
@@ -129,9 +158,15 @@ def run(args: argparse.Namespace) -> int:
                     log.flush()
                     if not args.quiet:
                         d = record.decision
+                        how = "memory" if d.path is DecisionPath.MEMORY else d.status.value
+                        veto = (
+                            f"  vetoed {d.proposed_action.name}"
+                            if d.vetoed and d.proposed_action is not None
+                            else ""
+                        )
                         print(
                             f"  seed {seed} step {record.step + 1:>2}/{limit} "
-                            f"{d.action.name:<10} ({d.status.value}) {d.latency_s:5.2f} s"
+                            f"{d.action.name:<10} ({how}) {d.latency_s:5.2f} s{veto}"
                             f"{'  CRASH' if record.crashed else ''}",
                             flush=True,
                         )
@@ -178,6 +213,8 @@ def _summary(result: EpisodeResult) -> dict[str, Any]:
         else None,
         "latency_p50_s": statistics.median(latencies) if latencies else None,
         "decode": {k: statuses.count(k) for k in ("parsed", "reasked", "fallback")},
+        "fast_path_decisions": sum(s.decision.path is DecisionPath.MEMORY for s in result.steps),
+        "vetoes": sum(s.decision.vetoed for s in result.steps),
         "prompt_tokens": sum(s.decision.prompt_tokens for s in result.steps),
         "completion_tokens": sum(s.decision.completion_tokens for s in result.steps),
         "wall_seconds": result.wall_seconds,

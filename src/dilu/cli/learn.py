@@ -9,11 +9,14 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from dilu.cli.common import (
+    add_fast_safe_arguments,
     add_llm_arguments,
     add_setting_arguments,
+    build_guard,
     build_llm,
     build_setting,
     llm_description,
+    styled_teacher,
     write_json,
 )
 from dilu.config import PROTOCOL_SEEDS
@@ -116,14 +119,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "keep the text the agent read, and the teacher reflector writes its corrections "
         "in its compact reasoning style",
     )
-    p.add_argument(
-        "--safety",
-        nargs="?",
-        const="plain",
-        choices=["plain", "strict"],
-        default=None,
-        help="drive behind the safety guard (strict: SafetyGuard(strict=True)) and keep each "
-        "veto as a correction memory: the scene, the guard's replacement, the teacher's reasons",
+    add_fast_safe_arguments(
+        p,
+        fast_path=False,
+        safety_help="drive behind the safety guard (strict: SafetyGuard(strict=True)) and keep "
+        "each veto as a correction memory: the scene, the guard's replacement, the teacher's "
+        "reasons",
     )
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
     p.add_argument(
@@ -206,7 +207,7 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     if args.reflector == "teacher":
         from dilu.reflect.teacher_reflector import TeacherReflector
 
-        return TeacherReflector(_styled_teacher(args), lookback=args.lookback)
+        return TeacherReflector(styled_teacher(args), lookback=args.lookback)
     from dilu.reflect.llm import LLMReflector
 
     return LLMReflector(
@@ -214,23 +215,6 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
         lookback=args.lookback,
         teacher_check=TeacherDriver() if args.teacher_check else None,
     )
-
-
-def _styled_teacher(args: argparse.Namespace) -> Any:
-    """A `TeacherDriver` that writes in the run's reasoning style (compact with --compact)."""
-    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
-
-    style: ReasoningStyle = "compact" if args.description == "compact" else "full"
-    return TeacherDriver(reasoning=style)
-
-
-def _build_guard(args: argparse.Namespace) -> Any:
-    """The safety guard ``--safety`` asks for, its reasons in the run's reasoning style."""
-    if args.safety is None:
-        return None
-    from dilu.safety import SafetyGuard
-
-    return SafetyGuard(_styled_teacher(args), strict=args.safety == "strict")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -280,7 +264,7 @@ def run(args: argparse.Namespace) -> int:
         memory,
         reflector=build_reflector(args, llm),
         few_shot=args.few_shot,
-        safety=_build_guard(args),
+        safety=build_guard(args),
         **prompt_options(args.description),
     )
     config: dict[str, Any] = {
