@@ -11,6 +11,7 @@ from typing import Any
 from dilu.config import SETTINGS, HighwaySetting, resolve_setting
 from dilu.errors import ConfigError
 from dilu.llm.base import LLMClient
+from dilu.llm.models import DEFAULT_MODEL, PACKAGED_MODELS
 from dilu.memory.base import MemoryStore
 
 __all__ = [
@@ -73,7 +74,8 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         "--model-path",
         default=None,
         help="the embedded model: a GGUF file or a packaged model name "
-        "(gemma3-270m, the default; smollm2-135m)",
+        f"({DEFAULT_MODEL}, the default; "
+        f"{', '.join(n for n in PACKAGED_MODELS if n != DEFAULT_MODEL)})",
     )
     g.add_argument("--temperature", type=float, default=0.0)
     g.add_argument("--max-tokens", type=int, default=None, help="most tokens per answer")
