@@ -17,7 +17,8 @@ import logging
 import os
 import struct
 import tempfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -223,21 +224,29 @@ def _locate_gemma3(model: PackagedModel, cache_dir: Path, verify: bool) -> Path:
         return target
     # Assemble beside the target and rename, so a file at ``target`` is always a whole,
     # hash-checked one even if assembly is interrupted.
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=".assembling-", suffix=".gguf", dir=cache_dir)
-    os.close(fd)
     try:
-        gemma.assemble(tmp_name, overwrite=True)
-        os.replace(tmp_name, target)
+        with _aside(cache_dir, ".gguf") as tmp_name:
+            gemma.assemble(tmp_name, overwrite=True)
+            os.replace(tmp_name, target)
     except (OSError, ValueError) as exc:
         raise ModelFileError(
             f"could not assemble {model.filename} into {cache_dir}: {exc}; check free disk "
             f"space, set {MODEL_DIR_ENV} to a writable folder, or reinstall {model.package}"
         ) from exc
-    finally:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
     return target
+
+
+@contextmanager
+def _aside(cache_dir: Path, suffix: str) -> Iterator[str]:
+    """A temporary file in ``cache_dir``, to be renamed into place; removed if it is left."""
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix=".partial-", suffix=suffix, dir=cache_dir)
+    os.close(fd)
+    try:
+        yield name
+    finally:
+        if os.path.exists(name):
+            os.unlink(name)
 
 
 _GGML_TYPE_Q4_0 = 2
@@ -270,37 +279,33 @@ def _locate_gemma3_q4_embedding(model: PackagedModel, cache_dir: Path, verify: b
         raise MissingDependencyError(
             "llama-cpp-python", "llama", f"Deriving the model {model.name!r}"
         ) from exc
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=".deriving-", suffix=".gguf", dir=cache_dir)
-    os.close(fd)
+    params = llama_cpp.llama_model_quantize_default_params()
+    params.ftype = _LLAMA_FTYPE_MOSTLY_Q4_K_M  # the source's own mix: tensors kept as they are
+    params.allow_requantize = True
+    params.token_embedding_type = _GGML_TYPE_Q4_0
+    params.output_tensor_type = _GGML_TYPE_Q4_0
+    params.nthread = 1
     try:
-        params = llama_cpp.llama_model_quantize_default_params()
-        params.ftype = _LLAMA_FTYPE_MOSTLY_Q4_K_M  # the source's own mix: tensors kept as they are
-        params.allow_requantize = True
-        params.token_embedding_type = _GGML_TYPE_Q4_0
-        params.output_tensor_type = _GGML_TYPE_Q4_0
-        params.nthread = 1
-        rc = llama_cpp.llama_model_quantize(
-            str(base).encode(), tmp_name.encode(), ctypes.byref(params)
-        )
-        if rc != 0:
-            raise OSError(f"llama.cpp's quantiser returned {rc}")
-        check_gguf(tmp_name)
-        digest = _sha256(Path(tmp_name))
-        size = Path(tmp_name).stat().st_size
-        os.replace(tmp_name, target)
-        fd, tmp_record = tempfile.mkstemp(prefix=".deriving-", suffix=".json", dir=cache_dir)
-        with os.fdopen(fd, "w") as fh:
-            json.dump({"source": base.name, "size": size, "sha256": digest}, fh)
-        os.replace(tmp_record, record)
+        with _aside(cache_dir, ".gguf") as tmp_name:
+            rc = llama_cpp.llama_model_quantize(
+                str(base).encode(), tmp_name.encode(), ctypes.byref(params)
+            )
+            if rc != 0:
+                raise OSError(f"llama.cpp's quantiser returned {rc}")
+            check_gguf(tmp_name)
+            digest = _sha256(Path(tmp_name))
+            size = Path(tmp_name).stat().st_size
+            os.replace(tmp_name, target)
+        with _aside(cache_dir, ".json") as tmp_record:
+            Path(tmp_record).write_text(
+                json.dumps({"source": base.name, "size": size, "sha256": digest})
+            )
+            os.replace(tmp_record, record)
     except (OSError, ModelFileError) as exc:
         raise ModelFileError(
             f"could not derive {model.filename} from {base} into {cache_dir}: {exc}; check "
             f"free disk space, or set {MODEL_DIR_ENV} to a writable folder"
         ) from exc
-    finally:
-        if os.path.exists(tmp_name):
-            os.unlink(tmp_name)
     if digest != _Q4_EMBEDDING_SHA256:
         logger.warning(
             "%s differs from the file dilu's docs measured (another llama.cpp quantiser?); "
