@@ -19,6 +19,7 @@ from dilu.errors import (
 )
 from dilu.llm import models
 from dilu.llm.llama_cpp import LlamaCppClient, choice_grammar
+from dilu.memory._durable import sha256_file
 from dilu.types import GenerationSettings, Message
 
 HAVE_LLAMA = importlib.util.find_spec("llama_cpp") is not None
@@ -141,7 +142,7 @@ def test_q4_embedding_variant_is_derived_once_and_rederived_when_damaged(tmp_pat
     base = tmp_path / models.PACKAGED_MODELS["gemma3-270m"].filename
     record = json.loads(derived.with_suffix(".json").read_text())
     assert record["size"] == derived.stat().st_size
-    assert record["sha256"] == models._sha256(derived)
+    assert record["sha256"] == sha256_file(derived)
     # Only the 640 x 262,144 embedding changed: Q8_0 (170 MiB) to Q4_0 (90 MiB).
     assert base.stat().st_size - derived.stat().st_size == 80 * 2**20
     stamp = derived.stat().st_mtime_ns

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import base64
 import ctypes
-import hashlib
 import importlib
 import importlib.metadata
 import importlib.util
@@ -16,14 +15,13 @@ import json
 import logging
 import os
 import struct
-import tempfile
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import contextmanager
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
 from dilu.errors import MissingDependencyError, ModelFileError
+from dilu.memory._durable import atomic_path, atomic_write, sha256_file
 
 __all__ = [
     "DEFAULT_MODEL",
@@ -164,14 +162,6 @@ def _record_size(model: PackagedModel) -> int | None:
     return None
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with path.open("rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _record_sha256(model: PackagedModel) -> str | None:
     for entry in importlib.metadata.files(model.package) or []:
         if entry.name == model.filename and entry.hash is not None and entry.hash.mode == "sha256":
@@ -181,7 +171,7 @@ def _record_sha256(model: PackagedModel) -> str | None:
 
 
 def _check_hash(path: Path, expected: str | None, fix: str) -> None:
-    if expected is not None and _sha256(path) != expected:
+    if expected is not None and sha256_file(path) != expected:
         raise ModelFileError(f"{path} fails its SHA-256 check: the file is corrupt; {fix}")
 
 
@@ -225,28 +215,15 @@ def _locate_gemma3(model: PackagedModel, cache_dir: Path, verify: bool) -> Path:
     # Assemble beside the target and rename, so a file at ``target`` is always a whole,
     # hash-checked one even if assembly is interrupted.
     try:
-        with _aside(cache_dir, ".gguf") as tmp_name:
-            gemma.assemble(tmp_name, overwrite=True)
-            os.replace(tmp_name, target)
+        cache_dir.mkdir(parents=True, exist_ok=True)
+        with atomic_path(target) as tmp:
+            gemma.assemble(str(tmp), overwrite=True)
     except (OSError, ValueError) as exc:
         raise ModelFileError(
             f"could not assemble {model.filename} into {cache_dir}: {exc}; check free disk "
             f"space, set {MODEL_DIR_ENV} to a writable folder, or reinstall {model.package}"
         ) from exc
     return target
-
-
-@contextmanager
-def _aside(cache_dir: Path, suffix: str) -> Iterator[str]:
-    """A temporary file in ``cache_dir``, to be renamed into place; removed if it is left."""
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    fd, name = tempfile.mkstemp(prefix=".partial-", suffix=suffix, dir=cache_dir)
-    os.close(fd)
-    try:
-        yield name
-    finally:
-        if os.path.exists(name):
-            os.unlink(name)
 
 
 _GGML_TYPE_Q4_0 = 2
@@ -286,21 +263,16 @@ def _locate_gemma3_q4_embedding(model: PackagedModel, cache_dir: Path, verify: b
     params.output_tensor_type = _GGML_TYPE_Q4_0
     params.nthread = 1
     try:
-        with _aside(cache_dir, ".gguf") as tmp_name:
+        with atomic_path(target) as tmp:
             rc = llama_cpp.llama_model_quantize(
-                str(base).encode(), tmp_name.encode(), ctypes.byref(params)
+                str(base).encode(), str(tmp).encode(), ctypes.byref(params)
             )
             if rc != 0:
                 raise OSError(f"llama.cpp's quantiser returned {rc}")
-            check_gguf(tmp_name)
-            digest = _sha256(Path(tmp_name))
-            size = Path(tmp_name).stat().st_size
-            os.replace(tmp_name, target)
-        with _aside(cache_dir, ".json") as tmp_record:
-            Path(tmp_record).write_text(
-                json.dumps({"source": base.name, "size": size, "sha256": digest})
-            )
-            os.replace(tmp_record, record)
+            check_gguf(tmp)
+            digest, size = sha256_file(tmp), tmp.stat().st_size
+        with atomic_write(record) as fh:
+            fh.write(json.dumps({"source": base.name, "size": size, "sha256": digest}).encode())
     except (OSError, ModelFileError) as exc:
         raise ModelFileError(
             f"could not derive {model.filename} from {base} into {cache_dir}: {exc}; check "

@@ -14,7 +14,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
-__all__ = ["atomic_write", "fsync_dir", "fsync_file", "lock_exclusive", "sha256_file"]
+__all__ = [
+    "atomic_path",
+    "atomic_write",
+    "fsync_dir",
+    "fsync_file",
+    "lock_exclusive",
+    "sha256_file",
+]
 
 
 def fsync_file(path: Path) -> None:
@@ -63,20 +70,29 @@ def sha256_file(path: Path) -> str:
 
 
 @contextlib.contextmanager
-def atomic_write(path: Path) -> Iterator[BinaryIO]:
-    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
+def atomic_path(path: Path) -> Iterator[Path]:
+    """A temporary path beside ``path``, for writers that take a file name.
 
-    On any error the temporary file is removed and ``path`` is left as it was.
+    Whatever is written there replaces ``path`` atomically (flushed to disk first) when
+    the block ends; on any error it is removed and ``path`` is left as it was.
     """
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
     try:
-        with open(tmp, "wb") as f:
-            yield f
-            f.flush()
-            os.fsync(f.fileno())
+        yield tmp
+        fsync_file(tmp)
         os.replace(tmp, path)
         fsync_dir(path.parent)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+@contextlib.contextmanager
+def atomic_write(path: Path) -> Iterator[BinaryIO]:
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
+
+    On any error the temporary file is removed and ``path`` is left as it was.
+    """
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        yield f
