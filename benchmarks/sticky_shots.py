@@ -31,18 +31,14 @@ from dilu.reflect.teacher import TeacherDriver
 
 sys.path.insert(0, str(Path(__file__).parent))
 from model_choice import SETTING, teacher_experiences  # noqa: E402
+from teacher_success import parse_seeds  # noqa: E402
 
 MARGINS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.1)
 
 
-def seed_range(text: str) -> list[int]:
-    first, _, last = text.partition("-")
-    return list(range(int(first), int(last or first) + 1))
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--seeds", type=seed_range, default=seed_range("400-411"))
+    ap.add_argument("--seeds", default="400-411", help="0-59 or 1,2,3 (never the protocol's)")
     ap.add_argument("--max-steps", type=int, default=10)
     ap.add_argument("--shots", type=int, default=3)
     ap.add_argument("--reasoning", choices=("full", "compact"), default="compact")
@@ -55,7 +51,7 @@ def main(argv=None):
     teacher = TeacherDriver(reasoning=args.reasoning)
     descriptor = HighwayDescriptor()
     episodes = []
-    for seed in args.seeds:
+    for seed in parse_seeds(args.seeds):
         scene, ranked = env.reset(seed), []
         for _ in range(args.max_steps):
             key = descriptor.describe(scene).key
