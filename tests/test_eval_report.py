@@ -11,6 +11,7 @@ from dilu.eval.report import (
     Quartiles,
     fingerprint,
     summarise,
+    wilson_interval,
 )
 from dilu.types import (
     Action,
@@ -121,6 +122,7 @@ def test_summary_computes_every_protocol_metric() -> None:
     s = summarise([_record(completed), _record(crashed)])
     assert s.episodes == 2 and s.errors == 0
     assert s.success_rate == 0.5
+    assert (s.success_low, s.success_high) == pytest.approx(wilson_interval(1, 2))
     assert s.collision_rate == 0.5
     assert s.success_steps is not None
     assert (s.success_steps.min, s.success_steps.max) == (0, 3)
@@ -229,3 +231,35 @@ def test_empty_report_renders() -> None:
 def test_fingerprint_is_stable_and_order_free() -> None:
     assert fingerprint({"a": 1, "b": [1, 2]}) == fingerprint({"b": [1, 2], "a": 1})
     assert fingerprint({"a": 1}) != fingerprint({"a": 2})
+
+
+def test_wilson_interval_matches_known_values_and_stays_in_range() -> None:
+    # Textbook value: 50 of 100 at 95 % is 40.4 % to 59.6 %.
+    low, high = wilson_interval(50, 100)
+    assert (low, high) == pytest.approx((0.4038, 0.5962), abs=1e-4)
+    # The protocol's sample size: 3 of 17 (the LLM-only agent's rate) is about 6 % to 41 %.
+    assert wilson_interval(3, 17) == pytest.approx((0.0619, 0.4103), abs=1e-4)
+    # All or nothing: the interval keeps the observed end and is not empty.
+    low0, high0 = wilson_interval(0, 17)
+    low17, high17 = wilson_interval(17, 17)
+    assert low0 == 0.0 and 0.15 < high0 < 0.2
+    assert high17 == 1.0 and low17 == pytest.approx(1 - high0)
+    # Wider for higher confidence, narrower for more episodes.
+    assert wilson_interval(3, 17, confidence=0.99)[1] > wilson_interval(3, 17)[1]
+    assert wilson_interval(30, 170)[1] < wilson_interval(3, 17)[1]
+
+
+@pytest.mark.parametrize(
+    ("successes", "n", "confidence", "message"),
+    [
+        (0, 0, 0.95, "at least one episode"),
+        (5, 4, 0.95, "between 0 and n=4"),
+        (-1, 4, 0.95, "between 0 and n=4"),
+        (1, 4, 1.0, "strictly between 0 and 1"),
+    ],
+)
+def test_wilson_interval_rejects_bad_input(
+    successes: int, n: int, confidence: float, message: str
+) -> None:
+    with pytest.raises(ValueError, match=message):
+        wilson_interval(successes, n, confidence)

@@ -30,6 +30,7 @@ from dilu.eval.report import (
     EvaluationReport,
     Quartiles,
     Summary,
+    wilson_interval,
 )
 from dilu.eval.runner import (
     EpisodeTask,
@@ -68,6 +69,7 @@ __all__ = [
     "idle_agent",
     "load_config",
     "make_runner",
+    "wilson_interval",
     "memory_subset",
     "parse_config",
     "rl_agent",

@@ -12,6 +12,7 @@ import json
 import math
 from collections.abc import Iterable, Sequence
 from datetime import datetime
+from statistics import NormalDist
 from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
@@ -265,6 +266,39 @@ class Quartiles(_Model):
         return " / ".join(f"{v:g}" for v in (self.min, self.q1, self.median, self.q3, self.max))
 
 
+def wilson_interval(successes: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval of a success rate of ``successes`` in ``n`` episodes.
+
+    Unlike the normal approximation it stays inside [0, 1] and is not empty at 0 or ``n``
+    successes, which matters at the protocol's 17 episodes per setting: 3 of 17 is
+    18 % with a 95 % interval of about 6 to 41 %.
+
+    Args:
+        successes: episodes that succeeded, 0 to ``n``.
+        n: episodes, at least 1.
+        confidence: the interval's coverage, strictly between 0 and 1.
+
+    Raises:
+        ValueError: ``n`` below 1, ``successes`` outside 0..``n``, or ``confidence`` outside
+            (0, 1).
+    """
+    if n < 1:
+        raise ValueError(f"wilson_interval() needs at least one episode, got n={n}")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be between 0 and n={n}, got {successes}")
+    if not 0.0 < confidence < 1.0:
+        raise ValueError(f"confidence must be strictly between 0 and 1, got {confidence}")
+    z = NormalDist().inv_cdf(0.5 + confidence / 2)
+    p = successes / n
+    denominator = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denominator
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denominator
+    # Clamp the rounding at the ends: 0 successes give exactly 0, n give exactly 1.
+    low = 0.0 if successes == 0 else max(0.0, centre - half)
+    high = 1.0 if successes == n else min(1.0, centre + half)
+    return low, high
+
+
 class Summary(_Model):
     """The protocol's metrics for one agent on one setting.
 
@@ -279,6 +313,8 @@ class Summary(_Model):
         errors: episodes stopped by an exception.
         success_steps: five-number summary of success steps.
         success_rate: share of episodes completed without collision.
+        success_low, success_high: the 95 % Wilson score interval of ``success_rate``
+            (`wilson_interval`); with 17 episodes it is 18 to 43 points wide.
         collision_rate: share of episodes that ended in a collision.
         mean_speed: mean over episodes of the ego's mean speed (m/s).
         lane_changes: mean lane changes per episode.
@@ -302,6 +338,8 @@ class Summary(_Model):
     errors: int
     success_steps: Quartiles | None
     success_rate: float
+    success_low: float
+    success_high: float
     collision_rate: float
     mean_speed: float | None
     lane_changes: float
@@ -336,6 +374,8 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
     completion = [x for r in records for x in r.completion_tokens]
     statuses = [s for r in records for s in r.statuses]
     speeds = [s for s in (r.mean_speed for r in records) if s is not None]
+    successes = sum(1 for r in records if r.succeeded)
+    low, high = wilson_interval(successes, n)
     return Summary(
         agent=first.agent,
         setting=first.setting,
@@ -343,7 +383,9 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
         episodes=n,
         errors=sum(1 for r in records if r.outcome is EpisodeOutcome.ERROR),
         success_steps=Quartiles.of([r.success_steps for r in records]),
-        success_rate=sum(1 for r in records if r.succeeded) / n,
+        success_rate=successes / n,
+        success_low=low,
+        success_high=high,
         collision_rate=sum(1 for r in records if r.crashed) / n,
         mean_speed=float(np.mean(speeds)) if speeds else None,
         lane_changes=float(np.mean([r.lane_changes for r in records])),
