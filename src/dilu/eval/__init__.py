@@ -69,10 +69,10 @@ __all__ = [
     "idle_agent",
     "load_config",
     "make_runner",
-    "wilson_interval",
     "memory_subset",
     "parse_config",
     "rl_agent",
     "run_experiment",
     "teacher_agent",
+    "wilson_interval",
 ]
