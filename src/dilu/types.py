@@ -302,6 +302,8 @@ class Provenance(_Record):
         recording: for trajectory data, the recording id.
         track: for trajectory data, the ego track id.
         note: free text.
+        reviewed_by: the person who last reviewed or edited it (``dilu view``).
+        reviewed_at: when they did (UTC).
     """
 
     source: str
@@ -315,6 +317,8 @@ class Provenance(_Record):
     recording: str | None = None
     track: int | None = None
     note: str | None = None
+    reviewed_by: str | None = None
+    reviewed_at: datetime | None = None
 
 
 class Experience(_Record):
