@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from dilu._io import sha256_file
 from dilu.errors import (
     ConfigError,
     LLMContextLengthError,
@@ -19,7 +20,6 @@ from dilu.errors import (
 )
 from dilu.llm import models
 from dilu.llm.llama_cpp import LlamaCppClient, choice_grammar
-from dilu.memory._durable import sha256_file
 from dilu.types import GenerationSettings, Message
 
 HAVE_LLAMA = importlib.util.find_spec("llama_cpp") is not None

@@ -248,4 +248,4 @@ def test_a_reader_of_the_previous_generation_still_finds_its_files(tmp_path):
     writer = FaissMemoryStore.open(path, HashingEmbedder(64))
     writer.add(sample_experiences(2, seed=77))
     writer.save()
-    assert old_data.is_dir() and len(list(old_data.iterdir())) == 3
+    assert old_data.is_dir() and len(list(old_data.iterdir())) == 4  # 3 data files + store.json

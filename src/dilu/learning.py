@@ -22,10 +22,10 @@ from typing import TYPE_CHECKING, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from dilu._io import atomic_write, fsync_dir, lock_exclusive
 from dilu.config import PROTOCOL_SEEDS
 from dilu.episode import StepCallback
 from dilu.errors import ConfigError, MissingDependencyError
-from dilu.memory._durable import atomic_write, fsync_dir, lock_exclusive
 from dilu.memory.base import MemoryStore
 from dilu.reflect.base import Rejection
 from dilu.reflect.success import SuccessSampler

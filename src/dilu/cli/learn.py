@@ -172,9 +172,10 @@ def open_or_create_store(path: Path, embedder: str) -> FaissMemoryStore:
     """Open the store in ``path``, or create it there from the seed experiences."""
     from dilu.memory import load_seed_experiences
     from dilu.memory.embedders.registry import make_embedder
-    from dilu.memory.faiss_store import MANIFEST_NAME, FaissMemoryStore
+    from dilu.memory.faiss_layout import read_manifest_if_any
+    from dilu.memory.faiss_store import FaissMemoryStore
 
-    if (path / MANIFEST_NAME).exists():
+    if read_manifest_if_any(path) is not None:
         return FaissMemoryStore.open(path)
     if path.exists() and any(path.iterdir()):
         raise ConfigError(
@@ -189,9 +190,10 @@ def open_or_create_store(path: Path, embedder: str) -> FaissMemoryStore:
 
 def open_staged_store(path: Path, like: FaissMemoryStore) -> FaissMemoryStore:
     """Open the staged store in ``path``, or create an empty one with ``like``'s embedder."""
-    from dilu.memory.faiss_store import MANIFEST_NAME, FaissMemoryStore
+    from dilu.memory.faiss_layout import read_manifest_if_any
+    from dilu.memory.faiss_store import FaissMemoryStore
 
-    if (path / MANIFEST_NAME).exists():
+    if read_manifest_if_any(path) is not None:
         return FaissMemoryStore.open(path, like.embedder)
     store = FaissMemoryStore(like.embedder, path)
     store.save()

@@ -44,6 +44,23 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     init.add_argument("--empty", action="store_true", help="create the store without the seeds")
     init.set_defaults(func=_init)
 
+    recover = actions.add_parser(
+        "recover",
+        help="rebuild a lost or unreadable MANIFEST.json from the store's newest sound generation",
+        description="Checks every generation folder, newest first, and points a new manifest "
+        "at the first whose files agree. Deletes nothing: newer damaged generations are "
+        "renamed damaged-gen-NNNNNN and an unreadable manifest is moved aside.",
+    )
+    recover.add_argument("dir", type=Path, help="the store's folder")
+    recover.add_argument(
+        "--embedder",
+        default=None,
+        metavar="ID",
+        help="the store's embedder id (e.g. scene-features-v1); needed only for stores saved "
+        "before dilu recorded it in each generation",
+    )
+    recover.set_defaults(func=_recover)
+
     stats = actions.add_parser("stats", help="show counts, embedder, index and disk use")
     stats.add_argument("dir", type=Path)
     stats.add_argument("--json", action="store_true", help="print JSON")
@@ -116,26 +133,50 @@ def _embedder_option(parser: argparse.ArgumentParser, for_new: bool = False) -> 
 def _open(path: Path) -> FaissMemoryStore:
     from dilu.memory.faiss_store import FaissMemoryStore
 
+    if path.is_file():
+        raise ConfigError(f"{path} is a file, not a memory store folder; pass the store's folder")
     if not path.is_dir():
-        raise ConfigError(f"{path} is not a folder; create a store with 'dilu memory init {path}'")
+        raise ConfigError(f"{path} does not exist; create a store with 'dilu memory init {path}'")
     return FaissMemoryStore.open(path)
 
 
 def _open_or_create(path: Path, embedder: str) -> tuple[FaissMemoryStore, bool]:
     from dilu.memory.embedders import make_embedder
-    from dilu.memory.faiss_store import MANIFEST_NAME, FaissMemoryStore
+    from dilu.memory.faiss_layout import read_manifest_if_any
+    from dilu.memory.faiss_store import FaissMemoryStore
 
-    if (path / MANIFEST_NAME).exists():
+    if path.is_file():
+        raise ConfigError(f"{path} is a file, not a memory store folder; pass a folder")
+    # Refuses a folder holding store parts without a manifest: it is never a new store.
+    if read_manifest_if_any(path) is not None:
         return FaissMemoryStore.open(path), False
     return FaissMemoryStore(make_embedder(embedder), path), True
+
+
+def _recover(args: argparse.Namespace) -> int:
+    from dilu.memory.faiss_store import FaissMemoryStore
+
+    done = FaissMemoryStore.recover(args.dir, args.embedder)
+    print(
+        f"recovered {args.dir}: generation {done.generation} ({done.data_dir}), "
+        f"{done.count} experiences, embedder {done.embedder_id}"
+    )
+    for name, reason in done.set_aside.items():
+        print(f"kept a damaged generation as {name}: {reason}")
+    if done.previous_manifest:
+        print(f"moved the unreadable manifest to {done.previous_manifest}")
+    return 0
 
 
 def _init(args: argparse.Namespace) -> int:
     from dilu.memory import load_seed_experiences
     from dilu.memory.embedders import make_embedder
-    from dilu.memory.faiss_store import MANIFEST_NAME, FaissMemoryStore
+    from dilu.memory.faiss_layout import read_manifest_if_any
+    from dilu.memory.faiss_store import FaissMemoryStore
 
-    if (args.dir / MANIFEST_NAME).exists():
+    if args.dir.is_file():
+        raise ConfigError(f"{args.dir} is a file; pass a new or empty folder")
+    if read_manifest_if_any(args.dir) is not None:
         raise MemoryStoreError(
             f"{args.dir} already holds a memory store; inspect it with 'dilu memory stats "
             f"{args.dir}' or choose a new folder"

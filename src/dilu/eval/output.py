@@ -24,9 +24,9 @@ from typing import Any
 
 from pydantic import ValidationError
 
+from dilu._io import lock_exclusive
 from dilu.errors import ConfigError
 from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
-from dilu.memory._durable import lock_exclusive
 
 __all__ = ["EPISODES_FILE", "EpisodeLog", "RunDirectory", "environment_versions"]
 

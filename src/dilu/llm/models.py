@@ -20,8 +20,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
 
+from dilu._io import atomic_path, atomic_write, sha256_file
 from dilu.errors import MissingDependencyError, ModelFileError
-from dilu.memory._durable import atomic_path, atomic_write, sha256_file
 
 __all__ = [
     "DEFAULT_MODEL",

@@ -15,8 +15,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from dilu._io import atomic_write
 from dilu.errors import ConfigError
-from dilu.memory._durable import atomic_write
 from dilu.types import Experience
 
 __all__ = [

@@ -8,6 +8,8 @@ A saved store is a folder::
         index.faiss        the FAISS index (FAISS's own binary format, no pickle)
         experiences.jsonl  one Experience per line, in insertion order
         catalog.json       labels, ids, key digests, kinds and actions, line by line
+        store.json         the manifest's store fields (embedder, dimension, count,
+                           options), so a lost manifest can be rebuilt (`recover`)
 
 A save writes a complete new generation folder beside the current one, fsyncs it,
 and only then replaces ``MANIFEST.json`` by an atomic rename. Until that rename the
@@ -15,6 +17,10 @@ manifest names the previous generation, which a save never touches, so a process
 killed at any point (or a full disk) leaves the previous state loadable. The
 previous generation is kept after a switch so that a reader that has just read the
 old manifest still finds its files.
+
+A folder that holds generation folders or data files but no readable manifest is
+never treated as new: opening or saving there is refused, and `recover` rebuilds the
+manifest from the newest generation whose files check out, deleting nothing.
 """
 
 from __future__ import annotations
@@ -35,9 +41,9 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from dilu._io import fsync_dir, fsync_file, lock_exclusive, sha256_file
 from dilu.errors import MemoryCorruptError, MemoryStoreError
-from dilu.memory._durable import fsync_dir, fsync_file, lock_exclusive, sha256_file
-from dilu.types import ExperienceKind
+from dilu.types import Experience, ExperienceKind
 
 __all__ = [
     "FORMAT",
@@ -48,8 +54,12 @@ __all__ = [
     "IndexInfo",
     "Manifest",
     "StoreOptions",
+    "Recovery",
     "read_generation",
     "read_manifest",
+    "read_manifest_if_any",
+    "recover",
+    "store_parts",
     "write_generation",
 ]
 
@@ -81,11 +91,14 @@ SAVE_STAGES = (
 _INDEX_FILE = "index.faiss"
 _EXPERIENCES_FILE = "experiences.jsonl"
 _CATALOG_FILE = "catalog.json"
+_META_FILE = "store.json"
 _DATA_FILES = (_INDEX_FILE, _EXPERIENCES_FILE, _CATALOG_FILE)
+_PART_FILES = (*_DATA_FILES, _META_FILE, MANIFEST_NAME)
 _LOCK_FILE = ".lock"
 _GEN_DIR = re.compile(r"^gen-(\d{6,})$")
 _TMP_DIR = re.compile(r"^\.tmp-gen-\d{6,}-[0-9a-f]+$")
 _KINDS = {k.value for k in ExperienceKind}
+_STORE_FIELDS = {"embedder_id", "dim", "count", "next_label", "index", "options"}
 
 
 def _checkpoint(stage: str) -> None:
@@ -160,17 +173,69 @@ class Catalog(BaseModel):
     actions: list[int]
 
 
+def store_parts(root: Path) -> list[str]:
+    """The names in ``root`` that belong to a saved store: generation folders and data files.
+
+    Unfinished temporary generations and the lock file are not parts: they hold nothing
+    that was ever saved. A missing or unreadable folder has no parts.
+    """
+    try:
+        names = [p.name for p in root.iterdir()]
+    except OSError:
+        return []
+    return sorted(n for n in names if _GEN_DIR.match(n) or n in _PART_FILES)
+
+
+def _orphaned(root: Path, parts: Sequence[str]) -> MemoryCorruptError:
+    gens = [p for p in parts if _GEN_DIR.match(p)]
+    found = f"{len(gens)} generation folder(s), newest {gens[-1]}" if gens else ", ".join(parts)
+    return MemoryCorruptError(
+        f"{root} holds parts of a memory store ({found}) but no readable {MANIFEST_NAME}; "
+        f"nothing was changed. Rebuild the manifest with 'dilu memory recover {root}' "
+        "(FaissMemoryStore.recover), which keeps every file"
+    )
+
+
+def read_manifest_if_any(root: Path) -> Manifest | None:
+    """The manifest of the store in ``root``, or ``None`` when ``root`` holds no store part.
+
+    Raises:
+        MemoryCorruptError: ``root`` holds generation folders or data files but no
+            manifest (a lost or deleted ``MANIFEST.json``), or the manifest is damaged.
+        MemoryStoreError: the manifest is of a newer format version.
+    """
+    if (root / MANIFEST_NAME).exists():
+        return read_manifest(root)
+    parts = store_parts(root)
+    if parts:
+        raise _orphaned(root, parts)
+    return None
+
+
 def read_manifest(root: Path) -> Manifest:
     """Read and check ``root/MANIFEST.json``.
 
     Raises:
-        MemoryStoreError: there is no manifest, or it is of a newer format version.
-        MemoryCorruptError: it is not valid JSON or lacks fields.
+        MemoryStoreError: there is no store, or its manifest is of a newer format version.
+        MemoryCorruptError: the manifest is not valid JSON or lacks fields, or it is
+            missing while generation folders remain.
     """
     path = root / MANIFEST_NAME
     try:
         raw = path.read_bytes()
     except FileNotFoundError:
+        parts = store_parts(root)
+        if parts:
+            raise _orphaned(root, parts) from None
+        if root.is_file():
+            raise MemoryStoreError(
+                f"{root} is a file, not a memory store folder; pass the store's folder"
+            ) from None
+        if root.is_dir() and any(root.iterdir()):
+            raise MemoryStoreError(
+                f"{root} holds no memory store (no {MANIFEST_NAME}, and other files); "
+                "pass a store's folder, or create a store in an empty or new folder"
+            ) from None
         raise MemoryStoreError(
             f"{root} holds no memory store (no {MANIFEST_NAME}); create one with "
             "FaissMemoryStore(path=...) and save(), or 'dilu memory init'"
@@ -243,26 +308,17 @@ def write_generation(
     """
     import faiss
 
+    # Refuse a foreign or orphaned folder before creating anything (the lock file
+    # included) in it; the check is repeated under the lock.
+    if root.is_dir():
+        _refuse_unless_store_or_new(root)
     try:
         root.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise MemoryStoreError(f"cannot create the memory folder {root}: {exc}") from exc
     with _DirLock(root):
-        current = read_manifest(root) if (root / MANIFEST_NAME).exists() else None
-        if current is None:
-            strangers = [
-                p.name
-                for p in root.iterdir()
-                if p.name != _LOCK_FILE
-                and not _GEN_DIR.match(p.name)
-                and not _TMP_DIR.match(p.name)
-            ]
-            if strangers:
-                raise MemoryStoreError(
-                    f"{root} is not empty and holds no memory store (found {strangers[0]!r}); "
-                    "save to an empty or new folder"
-                )
-        elif new_home:
+        current = _refuse_unless_store_or_new(root)
+        if current is not None and new_home:
             raise MemoryStoreError(
                 f"{root} already holds a memory store; open it with FaissMemoryStore.open() "
                 "and merge, or save to an empty folder"
@@ -275,7 +331,8 @@ def write_generation(
         try:
             tmp.mkdir()
             _checkpoint("begin")
-            files = _write_files(tmp, faiss, index, records, catalog)
+            fields = _StoreFields.model_validate(manifest.model_dump(include=_STORE_FIELDS))
+            files = _write_files(tmp, faiss, index, records, catalog, fields)
             os.rename(tmp, final)
             fsync_dir(root)
             _checkpoint("generation-renamed")
@@ -314,8 +371,40 @@ def write_generation(
         return generation
 
 
+def _refuse_unless_store_or_new(root: Path) -> Manifest | None:
+    """The current manifest, or ``None`` for a folder a new store may be written into."""
+    current = read_manifest_if_any(root)
+    if current is None:
+        strangers = sorted(
+            p.name for p in root.iterdir() if p.name != _LOCK_FILE and not _TMP_DIR.match(p.name)
+        )
+        if strangers:
+            raise MemoryStoreError(
+                f"{root} is not empty and holds no memory store (found {strangers[0]!r}); "
+                "save to an empty or new folder"
+            )
+    return current
+
+
+class _StoreFields(BaseModel):
+    """``store.json``: what a generation needs besides its data to rebuild the manifest."""
+
+    model_config = ConfigDict(extra="ignore")
+    embedder_id: str
+    dim: int
+    count: int
+    next_label: int
+    index: IndexInfo
+    options: StoreOptions = Field(default_factory=StoreOptions)
+
+
 def _write_files(
-    folder: Path, faiss: Any, index: Any, records: Sequence[bytes], catalog: Catalog
+    folder: Path,
+    faiss: Any,
+    index: Any,
+    records: Sequence[bytes],
+    catalog: Catalog,
+    fields: _StoreFields,
 ) -> dict[str, FileEntry]:
     index_path = folder / _INDEX_FILE
     faiss.write_index(index, str(index_path))
@@ -339,6 +428,10 @@ def _write_files(
         f.flush()
         os.fsync(f.fileno())
     _checkpoint("catalog-written")
+    with open(folder / _META_FILE, "w", encoding="utf-8") as f:
+        f.write(fields.model_dump_json(indent=2))
+        f.flush()
+        os.fsync(f.fileno())
     fsync_dir(folder)
     return {
         name: FileEntry(sha256=sha256_file(folder / name), bytes=(folder / name).stat().st_size)
@@ -470,3 +563,177 @@ def _parse_catalog(raw: bytes, path: Path, count: int) -> Catalog:
     if not set(catalog.kinds) <= _KINDS:
         raise MemoryCorruptError(f"{path} names an unknown experience kind")
     return catalog
+
+
+class Recovery(BaseModel):
+    """What `recover` did: the generation a rebuilt manifest names, and what it set aside.
+
+    Attributes:
+        generation: the generation the new manifest names.
+        data_dir: its folder.
+        count: experiences it holds.
+        embedder_id: the embedder the store is recorded with.
+        set_aside: newer generation folders that failed their checks, renamed
+            ``damaged-gen-NNNNNN`` (kept, never deleted) with the reason for each.
+        previous_manifest: where an unreadable manifest was moved, if there was one.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    generation: int
+    data_dir: str
+    count: int
+    embedder_id: str
+    set_aside: dict[str, str] = Field(default_factory=dict)
+    previous_manifest: str | None = None
+
+
+def recover(root: Path, embedder_id: str | None = None) -> Recovery:
+    """Rebuild a lost or unreadable manifest from the newest generation that checks out.
+
+    Every generation folder is checked, newest first: its catalog parses and agrees
+    with its experience lines (each a valid experience whose id and key match the
+    catalog), and its index is readable and holds one vector per experience. The first
+    that passes becomes the store's data; newer ones that fail are renamed
+    ``damaged-gen-NNNNNN`` so that no later save deletes them. An unreadable manifest
+    is moved aside, not deleted. Nothing else is touched.
+
+    Args:
+        root: the store folder.
+        embedder_id: the embedder the store was built with. Needed only for
+            generations written before stores recorded it in ``store.json``; when
+            both are present they must agree.
+
+    Raises:
+        MemoryStoreError: ``root`` already holds a readable store, holds no
+            generation, or no generation passes (each one's reason is listed).
+    """
+    import faiss
+
+    if not root.is_dir():
+        raise MemoryStoreError(f"{root} is not a folder; pass the store's folder")
+    with _DirLock(root):
+        previous: str | None = None
+        if (root / MANIFEST_NAME).exists():
+            try:
+                manifest = read_manifest(root)
+            except MemoryCorruptError:
+                manifest = None
+            if manifest is not None:
+                raise MemoryStoreError(
+                    f"{root} already holds a readable memory store (generation "
+                    f"{manifest.generation}, {manifest.count} experiences); nothing to recover"
+                )
+        gens = sorted((int(m.group(1)), p) for p in root.iterdir() if (m := _GEN_DIR.match(p.name)))
+        if not gens:
+            raise MemoryStoreError(f"{root} holds no generation folder; nothing to recover")
+        failures: dict[str, str] = {}
+        for generation, folder in reversed(gens):
+            try:
+                fields = _check_generation(faiss, folder, embedder_id)
+            except MemoryCorruptError as exc:
+                failures[folder.name] = str(exc)
+                continue
+            set_aside: dict[str, str] = {}
+            for name, reason in failures.items():
+                damaged = root / f"damaged-{name}"
+                os.rename(root / name, damaged)
+                set_aside[damaged.name] = reason
+            if (root / MANIFEST_NAME).exists():
+                moved = root / f"{MANIFEST_NAME}.damaged-{secrets.token_hex(4)}"
+                os.rename(root / MANIFEST_NAME, moved)
+                previous = moved.name
+            manifest = Manifest(
+                **fields.model_dump(),
+                generation=generation,
+                data_dir=folder.name,
+                files={
+                    name: FileEntry(
+                        sha256=sha256_file(folder / name), bytes=(folder / name).stat().st_size
+                    )
+                    for name in _DATA_FILES
+                },
+                saved_at=datetime.now(timezone.utc).isoformat(),
+                dilu_version=_dilu_version(),
+            )
+            _switch_manifest(root, manifest)
+            log.info("recovered %s from %s (%d experiences)", root, folder.name, fields.count)
+            return Recovery(
+                generation=generation,
+                data_dir=folder.name,
+                count=fields.count,
+                embedder_id=fields.embedder_id,
+                set_aside=set_aside,
+                previous_manifest=previous,
+            )
+        reasons = "; ".join(f"{name}: {why}" for name, why in failures.items())
+        raise MemoryStoreError(f"no generation in {root} passes its checks ({reasons})")
+
+
+def _check_generation(faiss: Any, folder: Path, embedder_id: str | None) -> _StoreFields:
+    """The store fields of one generation folder, after checking its files agree."""
+    for name in _DATA_FILES:
+        if not (folder / name).is_file():
+            raise MemoryCorruptError(f"{name} is missing")
+    recorded: _StoreFields | None = None
+    if (folder / _META_FILE).is_file():
+        try:
+            recorded = _StoreFields.model_validate_json((folder / _META_FILE).read_bytes())
+        except ValidationError as exc:
+            raise MemoryCorruptError(
+                f"{_META_FILE} is not valid ({exc.error_count()} errors)"
+            ) from None
+    if recorded is None and embedder_id is None:
+        raise MemoryCorruptError(
+            f"it records no embedder (no {_META_FILE}: written by an older dilu); pass the "
+            "embedder id the store was built with (dilu memory recover DIR --embedder ID)"
+        )
+    if recorded is not None and embedder_id is not None and recorded.embedder_id != embedder_id:
+        raise MemoryCorruptError(
+            f"it was built with embedder {recorded.embedder_id!r}, not {embedder_id!r}"
+        )
+    lines = (folder / _EXPERIENCES_FILE).read_bytes().split(b"\n")
+    if lines and lines[-1] == b"":
+        lines.pop()
+    catalog = _parse_catalog(
+        (folder / _CATALOG_FILE).read_bytes(), folder / _CATALOG_FILE, len(lines)
+    )
+    for number, (raw, experience_id) in enumerate(zip(lines, catalog.ids, strict=True), 1):
+        try:
+            experience = Experience.model_validate_json(raw)
+        except ValidationError:
+            raise MemoryCorruptError(
+                f"{_EXPERIENCES_FILE} line {number} is not an experience"
+            ) from None
+        if experience.id != experience_id:
+            raise MemoryCorruptError(
+                f"{_EXPERIENCES_FILE} line {number} disagrees with the catalog"
+            )
+    try:
+        index = faiss.read_index(str(folder / _INDEX_FILE))
+    except RuntimeError as exc:
+        raise MemoryCorruptError(f"{_INDEX_FILE} is not a readable FAISS index ({exc})") from exc
+    if index.ntotal != len(lines):
+        raise MemoryCorruptError(
+            f"{_INDEX_FILE} holds {index.ntotal} vectors for {len(lines)} experiences"
+        )
+    if recorded is not None:
+        if recorded.count != len(lines) or recorded.dim != index.d:
+            raise MemoryCorruptError(f"{_META_FILE} disagrees with the data files")
+        return recorded
+    assert embedder_id is not None
+    try:
+        ivf = faiss.extract_index_ivf(index)
+    except RuntimeError:
+        ivf = None
+    info = (
+        IndexInfo(kind="ivf", nlist=int(ivf.nlist), trained_at=len(lines))
+        if ivf is not None
+        else IndexInfo(kind="flat")
+    )
+    return _StoreFields(
+        embedder_id=embedder_id,
+        dim=int(index.d),
+        count=len(lines),
+        next_label=max(catalog.labels, default=-1) + 1,
+        index=info,
+    )

@@ -31,9 +31,12 @@ from dilu.memory.faiss_layout import (
     Catalog,
     IndexInfo,
     Manifest,
+    Recovery,
     StoreOptions,
     read_generation,
     read_manifest,
+    read_manifest_if_any,
+    recover,
     write_generation,
 )
 from dilu.types import Action, Experience, Recall, Scene
@@ -46,6 +49,7 @@ __all__ = [
     "SAVE_STAGES",
     "FaissMemoryStore",
     "IndexKind",
+    "Recovery",
     "StoreStats",
 ]
 
@@ -210,8 +214,9 @@ class FaissMemoryStore(MemoryStore):
         self._lock = threading.RLock()
         self.path: Path | None = Path(path).expanduser() if path is not None else None
         manifest: Manifest | None = None
-        if self.path is not None and (self.path / MANIFEST_NAME).exists():
-            manifest = read_manifest(self.path)
+        if self.path is not None:
+            # A folder with generation folders but no manifest is refused, never emptied.
+            manifest = read_manifest_if_any(self.path)
         stored = manifest.options if manifest is not None else StoreOptions()
         self.dedupe = stored.dedupe if dedupe is None else bool(dedupe)
         self.index_option: IndexKind = stored.index if index is None else index
@@ -268,6 +273,25 @@ class FaissMemoryStore(MemoryStore):
         root = Path(path).expanduser()
         read_manifest(root)
         return cls(embedder, root, verify=verify, **options)
+
+    @staticmethod
+    def recover(path: str | Path, embedder_id: str | None = None) -> Recovery:
+        """Rebuild the lost or unreadable manifest of the store in ``path``; deletes nothing.
+
+        The newest generation folder whose files check out becomes the store's data;
+        newer ones that fail are kept, renamed ``damaged-gen-NNNNNN``.
+
+        Args:
+            path: the store's folder.
+            embedder_id: the store's embedder, needed only for generations written
+                by a dilu that did not record it (``embedder_id`` of the old manifest,
+                for example ``scene-features-v1``).
+
+        Raises:
+            MemoryStoreError: the folder holds a readable store already, or no
+                generation passes its checks.
+        """
+        return recover(Path(path).expanduser(), embedder_id)
 
     # ----------------------------------------------------------------- state
 

@@ -1,4 +1,4 @@
-"""Crash-safe file writing: write aside, fsync, rename, fsync the folder.
+"""Durable file writing, the one place dilu writes files crash-safely: write aside, fsync, rename.
 
 A rename within one folder is atomic on POSIX file systems, so a reader sees either
 the old file or the complete new one, never a torn write.
@@ -8,18 +8,23 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 import secrets
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
 
+logger = logging.getLogger(__name__)
+
 __all__ = [
+    "append_line",
     "atomic_path",
     "atomic_write",
     "fsync_dir",
     "fsync_file",
     "lock_exclusive",
+    "read_lines",
     "sha256_file",
 ]
 
@@ -96,3 +101,44 @@ def atomic_write(path: Path) -> Iterator[BinaryIO]:
     """
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         yield f
+
+
+def append_line(path: Path, line: str | bytes) -> None:
+    """Append one line to a log file and flush it to disk, repairing a torn tail first.
+
+    The file is locked while the line is written (``flock``, where the platform has it),
+    so several processes appending to one file write whole lines. A last line that a
+    crash left without its newline is cut before the new line goes in, so a killed
+    writer never glues its half line to the next one.
+    """
+    data = line.encode("utf-8") if isinstance(line, str) else line
+    data = data.rstrip(b"\n") + b"\n"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+    try:
+        lock_exclusive(fd)
+        size = os.fstat(fd).st_size
+        if size and os.pread(fd, 1, size - 1) != b"\n":
+            whole = os.pread(fd, size, 0)
+            logger.warning("%s: dropping an incomplete last line", path)
+            os.ftruncate(fd, whole.rfind(b"\n") + 1)
+        view = memoryview(data)
+        while view:
+            view = view[os.write(fd, view) :]
+        os.fsync(fd)
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def read_lines(path: Path) -> list[str]:
+    """The complete lines of a log file written by `append_line` (none if it is missing).
+
+    A last line without its newline was cut short by a crash and is left out.
+    """
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        return []
+    lines = data.split(b"\n")
+    lines.pop()  # after the last newline: empty, or a torn line
+    return [raw.decode("utf-8") for raw in lines if raw.strip()]
