@@ -57,6 +57,7 @@ nav:
       - The embedded LLM: embedded-llm.md
       - Memory from trajectories: trajectories.md
       - The teacher: teacher.md
+      - The browser view: view.md
   - Examples: examples.md
   - Command line: cli.md
   - Evaluation:

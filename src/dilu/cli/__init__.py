@@ -17,7 +17,7 @@ from dilu.errors import DiLuError
 
 __all__ = ["main", "build_parser"]
 
-_COMMANDS = ("drive", "memory", "learn", "eval")
+_COMMANDS = ("drive", "memory", "learn", "eval", "view")
 
 
 def build_parser() -> argparse.ArgumentParser:

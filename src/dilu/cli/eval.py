@@ -5,10 +5,13 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from dilu.errors import ConfigError
 from dilu.types import EpisodeOutcome
+
+if TYPE_CHECKING:
+    from dilu.eval.config import ExperimentConfig
 
 __all__ = ["register"]
 
@@ -91,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     from dilu.eval.config import load_config, parse_config
     from dilu.eval.protocol import run_experiment
     from dilu.eval.report import EpisodeRecord
+    from dilu.progress import Progress
 
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be at least 1, got {args.workers}")
@@ -113,34 +117,61 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / config.name
 
     count = 0
+    planned, recorded = _planned(config, out, args.agents)
+    bar = Progress(
+        planned, label="episodes", done=recorded, enabled=not (args.quiet or args.report_only)
+    )
 
     def progress(record: EpisodeRecord) -> None:
         nonlocal count
         count += 1
+        bar.advance()
         if args.quiet:
             return
         detail = f" ({record.error})" if record.error else ""
-        print(
+        bar.print(
             f"[{count}] {record.agent.name} {record.setting} seed {record.seed}: "
             f"{record.outcome.value}{detail}, success steps {record.success_steps}, "
-            f"{record.decisions} decisions in {record.wall_seconds:.1f} s",
-            flush=True,
+            f"{record.decisions} decisions in {record.wall_seconds:.1f} s"
         )
 
-    report = run_experiment(
-        config,
-        out,
-        source=args.config,
-        runner=args.runner,
-        workers=args.workers,
-        threads=args.threads,
-        agents=args.agents,
-        run=not args.report_only,
-        progress=progress,
-    )
+    with bar:
+        report = run_experiment(
+            config,
+            out,
+            source=args.config,
+            runner=args.runner,
+            workers=args.workers,
+            threads=args.threads,
+            agents=args.agents,
+            run=not args.report_only,
+            progress=progress,
+        )
     print(report.to_markdown())
     print(f"results in {out} ({count} episodes run now, {len(report.records)} in the report)")
     return 1 if any(r.outcome is EpisodeOutcome.ERROR for r in report.records) else 0
+
+
+def _planned(config: ExperimentConfig, out: Path, agents: list[str] | None) -> tuple[int, int]:
+    """How many episodes the run covers, and how many of them ``out`` already records."""
+    from dilu.eval.output import EPISODES_FILE, EpisodeLog
+
+    specs, _ = config.agent_specs()
+    names = {s.name for s in specs if agents is None or s.name in agents}
+    settings = {s.name for s in config.resolved_settings()}
+    seeds = set(config.seeds)
+    try:
+        records = EpisodeLog(out / EPISODES_FILE).load()
+    except ConfigError:
+        records = {}  # run_experiment reports a damaged file itself
+    done = sum(
+        1
+        for (agent, setting, seed), record in records.items()
+        if agent in names and setting in settings and seed in seeds
+        and record.outcome is not EpisodeOutcome.ERROR
+    )  # fmt: skip
+    total = len(names) * len(settings) * len(seeds)
+    return total, min(done, total)
 
 
 if __name__ == "__main__":  # pragma: no cover
