@@ -11,7 +11,6 @@ anywhere can be repeated: memories keep their ids, so storing one again replaces
 from __future__ import annotations
 
 import contextlib
-import os
 import threading
 from datetime import datetime, timezone
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from dilu._io import append_line, atomic_write, read_lines
 from dilu.errors import ConfigError
 from dilu.types import Action, Experience, ExperienceKind
 from dilu.view.stores import EditConflict, MemoryEdit, StoreHandle, apply_edit, etag
@@ -148,18 +148,11 @@ class StagedReview:
     def log(self) -> list[ReviewLogEntry]:
         """The committed verdicts, oldest first."""
         path = self.folder / REVIEW_LOG
-        if not path.is_file():
-            return []
         entries = []
-        lines = path.read_text(encoding="utf-8").split("\n")
-        for number, line in enumerate(lines, start=1):
-            if not line.strip():
-                continue
+        for number, line in enumerate(read_lines(path), start=1):
             try:
                 entries.append(ReviewLogEntry.model_validate_json(line))
             except ValidationError as exc:
-                if number == len(lines):  # cut short by a crash while appending
-                    continue
                 raise ConfigError(f"{path}, line {number}, is not a review record: {exc}") from exc
         return entries
 
@@ -308,8 +301,6 @@ class StagedReview:
             ) from exc
 
     def _write(self, pending: _Pending) -> None:
-        from dilu._io import atomic_write
-
         path = self.folder / REVIEW_PENDING
         if not pending.verdicts:
             with contextlib.suppress(FileNotFoundError):
@@ -319,10 +310,5 @@ class StagedReview:
             f.write(pending.model_dump_json(indent=2).encode("utf-8") + b"\n")
 
     def _append_log(self, entries: list[ReviewLogEntry]) -> None:
-        if not entries:
-            return
-        data = "".join(e.model_dump_json() + "\n" for e in entries).encode("utf-8")
-        with open(self.folder / REVIEW_LOG, "ab") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
+        for entry in entries:
+            append_line(self.folder / REVIEW_LOG, entry.model_dump_json())
