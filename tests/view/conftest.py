@@ -101,6 +101,12 @@ def made(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, Path]]:
 
 
 @pytest.fixture
+def light() -> tuple[HighwaySetting, list[str]]:
+    """The light setting the folders use, and the fake model's replies."""
+    return LIGHT, list(REPLIES)
+
+
+@pytest.fixture
 def copy(made: dict[str, Path], tmp_path: Path) -> dict[str, Path]:
     """The session's folders copied for one test; configs point at the copied stores."""
     target = tmp_path / "folders"

@@ -107,3 +107,71 @@ def test_bad_counts_are_refused():
         Progress(-1)
     with pytest.raises(ValueError):
         Progress(3, stream=io.StringIO()).advance(-2)
+
+
+# The commands: plain lines when stderr is not a terminal, a bar when it is.
+
+
+def _exported(tmp_path):
+    from dilu.cli import main
+
+    store = tmp_path / "store"
+    assert main(["memory", "init", str(store), "--embedder", "hashing"]) == 0
+    assert main(["memory", "export", str(store), str(tmp_path / "seeds.jsonl")]) == 0
+    return main, tmp_path / "seeds.jsonl"
+
+
+def test_memory_import_reports_progress_in_both_modes(tmp_path, capsys, monkeypatch):
+    main, exported = _exported(tmp_path)
+    capsys.readouterr()
+    hashing = ["--embedder", "hashing"]
+    assert main(["memory", "import", str(tmp_path / "a"), str(exported), *hashing]) == 0
+    captured = capsys.readouterr()
+    assert "experiences: 5/5 (100%)" in captured.err and "\r" not in captured.err
+    assert "imported 5 experiences" in captured.out
+    terminal = Terminal()
+    monkeypatch.setattr("sys.stderr", terminal)
+    assert main(["memory", "import", str(tmp_path / "b"), str(exported), *hashing]) == 0
+    assert "\r\x1b[2K" in terminal.getvalue() and "experiences [" in terminal.getvalue()
+
+
+def test_eval_and_learn_report_progress(tmp_path, capsys, light):
+    import json
+
+    from dilu.cli import main
+    from dilu.config import SETTINGS
+    from dilu.testing.openai_server import FakeOpenAIServer
+
+    LIGHT, REPLIES = light
+    config = {
+        "name": "progress",
+        "allow_scripted": True,
+        "seeds": [61, 62],
+        "max_steps": 2,
+        "settings": [LIGHT.model_dump(mode="json")],
+        "baselines": [],
+        "plots": False,
+        "runner": {"kind": "sequential"},
+        "agents": [{"name": "a", "kind": "dilu", "llm": {"kind": "scripted", "replies": REPLIES}}],
+    }
+    path = tmp_path / "progress.json"
+    path.write_text(json.dumps(config))
+    assert main(["eval", str(path), "--out", str(tmp_path / "eval")]) == 0
+    err = capsys.readouterr().err
+    assert "episodes: 1/2 (50%)" in err and "episodes: 2/2 (100%)" in err
+    assert main(["eval", str(path), "--out", str(tmp_path / "eval"), "--seeds", "61", "63"]) == 0
+    assert "episodes: 2/2 (100%)" in capsys.readouterr().err, "the recorded episode counts"
+
+    SETTINGS[LIGHT.name] = LIGHT
+    try:
+        with FakeOpenAIServer(reply=REPLIES) as server:
+            args = ["learn", "--setting", LIGHT.name, "--seeds", "71", "--max-steps", "2",
+                    "--memory", str(tmp_path / "m"), "--embedder", "hashing", "--reflector", "none",
+                    "--out", str(tmp_path / "learn"), "--llm", "openai", "--base-url",
+                    server.base_url, "--model", "fake"]  # fmt: skip
+            assert main(args) == 0
+    finally:
+        del SETTINGS[LIGHT.name]
+    captured = capsys.readouterr()
+    assert "episodes: 1/1 (100%)" in captured.err
+    assert "  step  1/2" in captured.out and "seed 71: " in captured.out

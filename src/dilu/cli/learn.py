@@ -223,7 +223,8 @@ def run(args: argparse.Namespace) -> int:
     """Run ``dilu learn``."""
     from dilu.agent import DriverAgent
     from dilu.envs.highway import HighwayEnvironment
-    from dilu.learning import LearningEpisode, learn, plot_learning
+    from dilu.learning import LearningEpisode, learn, plot_learning, read_learning_log
+    from dilu.progress import Progress
     from dilu.prompt import prompt_options
     from dilu.reflect.success import SuccessSampler
 
@@ -296,6 +297,8 @@ def run(args: argparse.Namespace) -> int:
         write_json(out / "config.json", config)
 
     limit = args.max_steps or setting.decisions
+    logged = {e.seed for e in read_learning_log(out)} & set(seeds)
+    bar = Progress(len(seeds), label="episodes", done=len(logged))
 
     def on_episode(entry: LearningEpisode) -> None:
         kinds = (
@@ -305,20 +308,19 @@ def run(args: argparse.Namespace) -> int:
             )
             or "nothing"
         )
-        print(
+        bar.advance()
+        bar.print(
             f"seed {entry.seed}: {entry.outcome.value}, success steps "
             f"{entry.success_steps}/{limit}; added {kinds}; rejected {len(entry.rejected)}; "
-            f"memory {entry.memory_size}",
-            flush=True,
+            f"memory {entry.memory_size}"
         )
 
     def on_step(record: Any) -> None:
         if not args.quiet:
             d = record.decision
-            print(
+            bar.print(
                 f"  step {record.step + 1:>2}/{limit} {d.action.name:<10} ({d.status.value}) "
-                f"{d.latency_s:5.2f} s{'  CRASH' if record.crashed else ''}",
-                flush=True,
+                f"{d.latency_s:5.2f} s{'  CRASH' if record.crashed else ''}"
             )
 
     env = HighwayEnvironment(setting)
@@ -338,6 +340,7 @@ def run(args: argparse.Namespace) -> int:
             on_step=on_step,
         )
     finally:
+        bar.close()
         env.close()
         llm.close()
         memory.close()

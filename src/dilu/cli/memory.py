@@ -16,6 +16,9 @@ if TYPE_CHECKING:
 
 __all__ = ["register"]
 
+_IMPORT_BATCH = 256
+"""Experiences embedded and added at a time by ``dilu memory import``."""
+
 
 def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     """Add ``dilu memory`` and its sub-commands."""
@@ -297,6 +300,7 @@ def _export(args: argparse.Namespace) -> int:
 
 def _import(args: argparse.Namespace) -> int:
     from dilu.memory.exchange import import_experiences
+    from dilu.progress import Progress
 
     try:
         experiences = import_experiences(args.file)
@@ -304,7 +308,12 @@ def _import(args: argparse.Namespace) -> int:
         raise ConfigError(f"cannot read {args.file}: {exc}") from exc
     store, created = _open_or_create(args.dir, args.embedder)
     before = len(store)
-    store.add(experiences)
+    # Embedding is the slow part: add in batches so the progress shows how far it is.
+    with Progress(len(experiences), label="experiences") as bar:
+        for start in range(0, len(experiences), _IMPORT_BATCH):
+            batch = experiences[start : start + _IMPORT_BATCH]
+            store.add(batch)
+            bar.advance(len(batch))
     store.save()
     note = " (new store)" if created else ""
     print(
