@@ -136,8 +136,8 @@ def main_(out: Path) -> None:
                 shoot(driver, f"{url}/runs/{vetoed.ref}", out / "episode.png")
                 shoot(
                     driver,
-                    f"{url}/compare?setting=lane-4-density-2&seed=5838&a=dilu-llm-only"
-                    "&b=dilu-fast-safe&step=6",
+                    f"{url}/compare?setting=lane-5-density-2.5&seed=5838&a=dilu-fast-path"
+                    "&b=dilu-fast-safe&step=9",
                     out / "compare.png",
                     height=700,
                 )

@@ -25,7 +25,8 @@ from PIL import Image  # noqa: E402
 from selenium.webdriver.chrome.options import Options  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
-from selenium.webdriver.support.ui import Select  # noqa: E402
+from selenium.webdriver.support import expected_conditions  # noqa: E402
+from selenium.webdriver.support.ui import Select, WebDriverWait  # noqa: E402
 
 from dilu.memory.faiss_store import FaissMemoryStore  # noqa: E402
 from dilu.types import Action  # noqa: E402
@@ -111,6 +112,16 @@ def snap(driver: webdriver.Chrome, shots: Path, name: str) -> None:
     driver.set_window_size(1280, 900)
 
 
+def click(driver: webdriver.Chrome, element) -> None:
+    """Click something that loads a new page, and wait until the new page is there."""
+    old = driver.find_element(By.TAG_NAME, "html")
+    element.click()
+    WebDriverWait(driver, 30).until(expected_conditions.staleness_of(old))
+    WebDriverWait(driver, 30).until(
+        lambda d: d.execute_script("return document.readyState") == "complete"
+    )
+
+
 def text(driver: webdriver.Chrome) -> str:
     return driver.find_element(By.TAG_NAME, "body").text
 
@@ -130,16 +141,16 @@ def test_runs_episode_decision_and_side_by_side(browser, shots, made):
         assert len(browser.find_elements(By.CSS_SELECTOR, "#episodes tbody tr")) == 4
         snap(browser, shots, "runs")
         Select(browser.find_element(By.NAME, "agent")).select_by_visible_text("careful")
-        browser.find_element(By.CSS_SELECTOR, "form.filters button").click()
+        click(browser, browser.find_element(By.CSS_SELECTOR, "form.filters button"))
         rows = browser.find_elements(By.CSS_SELECTOR, "#episodes tbody tr")
         assert len(rows) == 2 and all("careful" in r.text for r in rows)
-        browser.find_element(By.LINK_TEXT, "success steps").click()
+        click(browser, browser.find_element(By.LINK_TEXT, "success steps"))
         assert "sort=success_steps" in browser.current_url
 
-        browser.find_element(By.CSS_SELECTOR, "#episodes tbody tr td a").click()
+        click(browser, browser.find_element(By.CSS_SELECTOR, "#episodes tbody tr td a"))
         assert "Timeline" in text(browser)
         snap(browser, shots, "episode")
-        browser.find_element(By.CSS_SELECTOR, "#timeline tbody tr:nth-child(2) a").click()
+        click(browser, browser.find_element(By.CSS_SELECTOR, "#timeline tbody tr:nth-child(2) a"))
         frame = browser.find_element(By.ID, "frame")
         assert image_loaded(browser, frame)
         assert (
@@ -150,18 +161,18 @@ def test_runs_episode_decision_and_side_by_side(browser, shots, made):
         assert browser.find_elements(By.CSS_SELECTOR, "#recalled tbody tr")
         snap(browser, shots, "decision")
 
-        browser.find_element(By.CSS_SELECTOR, "#recalled tbody tr a").click()
+        click(browser, browser.find_element(By.CSS_SELECTOR, "#recalled tbody tr a"))
         assert "Memory " in browser.find_element(By.TAG_NAME, "h1").text
         browser.back()
-        browser.find_element(By.ID, "like").click()
+        click(browser, browser.find_element(By.ID, "like"))
         assert "most like decision 1" in text(browser)
         snap(browser, shots, "memories-like")
 
         browser.get(f"{url}/runs")
-        browser.find_element(By.PARTIAL_LINK_TEXT, "seed 52").click()
+        click(browser, browser.find_element(By.PARTIAL_LINK_TEXT, "seed 52"))
         frames = browser.find_elements(By.CSS_SELECTOR, "img.frame")
         assert len(frames) == 2 and all(image_loaded(browser, f) for f in frames)
-        browser.find_element(By.PARTIAL_LINK_TEXT, "decision 1 →").click()
+        click(browser, browser.find_element(By.PARTIAL_LINK_TEXT, "decision 1 →"))
         assert "decision 1" in text(browser)
         snap(browser, shots, "compare")
 
@@ -188,7 +199,7 @@ def _submit(browser, reasoning: str | None = None, action: str | None = None) ->
             select,
             action,
         )
-    browser.find_element(By.ID, "save").click()
+    click(browser, browser.find_element(By.ID, "save"))
 
 
 def test_edits_land_in_the_store_and_bad_ones_lose_nothing(browser, shots, copy):
@@ -259,7 +270,7 @@ def test_edits_land_in_the_store_and_bad_ones_lose_nothing(browser, shots, copy)
             By.ID, "reasoning"
         ).get_attribute("value")
         assert "browser-tester" in browser.find_element(By.ID, "provenance").text
-        browser.find_element(By.CSS_SELECTOR, "#delete button").click()
+        click(browser, browser.find_element(By.CSS_SELECTOR, "#delete button"))
         assert f"Deleted memory {exp.id}" in text(browser)
     assert FaissMemoryStore.open(store_dir).get(exp.id) is None
 
@@ -280,12 +291,11 @@ def test_review_staged_memories_and_the_learning_curve(browser, shots, copy):
         area = box.find_element(By.NAME, "reasoning")
         area.clear()
         area.send_keys(f"Reviewed: this is right.\nFinal decision: {keep.action.value}")
-        box.find_element(By.CSS_SELECTOR, "button[value=approve]").click()
-        browser.find_element(By.ID, f"m-{drop.id}").find_element(
-            By.CSS_SELECTOR, "button[value=reject]"
-        ).click()
+        click(browser, box.find_element(By.CSS_SELECTOR, "button[value=approve]"))
+        reject = browser.find_element(By.ID, f"m-{drop.id}")
+        click(browser, reject.find_element(By.CSS_SELECTOR, "button[value=reject]"))
         assert "1 approved, 1 rejected" in browser.find_element(By.ID, "commit").text
-        browser.find_element(By.CSS_SELECTOR, "#commit button").click()
+        click(browser, browser.find_element(By.CSS_SELECTOR, "#commit button"))
         assert "Committed: 1 approved" in text(browser)
         assert browser.find_elements(By.CSS_SELECTOR, "#review-log tbody tr")
         snap(browser, shots, "review-committed")

@@ -362,7 +362,7 @@ class _Handlers:
             seed=seed,
             agents=agents,
             chosen=chosen,
-            sides=sides,
+            columns=list(zip(chosen, sides, strict=True)),
             step=min(step, longest),
             longest=longest,
             choices=sorted({(e.setting, e.seed) for e in entries}, key=lambda k: (k[0], k[1] or 0)),
@@ -658,13 +658,21 @@ class _Handlers:
             for e in log
         ]
         reviewed = self.state.review.log() if self.state.review is not None else []
+        # An approved staged memory moves to the agent's store: link to where it is now.
+        holder: dict[str, str] = {}
+        for entry in log:
+            for added in entry.added:
+                for name, handle in self.state.handles.items():
+                    if handle.get(added.id) is not None:
+                        holder[added.id] = name
+                        break
         return self.pages.render(
             request,
             "learning.html",
             log=log,
             curve=learning_curve_svg(points),
             reviewed=reviewed,
-            store_name="staged" if "staged" in self.state.handles else "memory",
+            holder=holder,
             refs={e.ref for e in folder.episodes()},
         )
 
