@@ -196,3 +196,41 @@ def test_learning_and_review_pages(copy):
         == "tester"
     )
     assert c.get("/review").text.count('name="verdict" value="approve"') == len(staged) - 1
+
+
+def test_a_link_out_of_the_folder_is_refused(copy):
+    (copy["eval"] / "elsewhere").symlink_to(copy["root"] / "drive" / "config.json")
+    answer = client(copy["eval"]).get("/files/elsewhere")
+    assert answer.status_code == 403 and "outside the served folder" in answer.text
+
+
+def test_summary_records_show_their_series_and_replay_against_them(tmp_path, light):
+    from dilu.eval.config import parse_config
+    from dilu.eval.protocol import run_experiment
+
+    setting, replies = light
+    config = parse_config(
+        {
+            "name": "summary",
+            "allow_scripted": True,
+            "seeds": [81],
+            "max_steps": 3,
+            "settings": [setting.model_dump(mode="json")],
+            "baselines": [],
+            "detail": "summary",
+            "plots": False,
+            "runner": {"kind": "sequential"},
+            "agents": [
+                {"name": "a", "kind": "dilu", "llm": {"kind": "scripted", "replies": replies}}
+            ],
+        }
+    )
+    run_experiment(config, tmp_path / "eval")
+    c = client(tmp_path / "eval")
+    (entry,) = ServedFolder(tmp_path / "eval").episodes()
+    timeline = c.get(f"/runs/{entry.ref}").text
+    assert "keeps only the per-decision series" in timeline
+    assert timeline.count('<td class="num"><a href="/runs/') == 3
+    page = c.get(f"/runs/{entry.ref}/1").text
+    assert "the replay matches the recorded speeds and lanes at all 3 decisions" in page
+    assert "keeps no detail of the decision itself" in page
