@@ -216,7 +216,9 @@ class _Handlers:
         pairs: dict[tuple[str, int | None], list[str]] = {}
         for e in entries:
             pairs.setdefault((e.setting, e.seed), []).append(e.agent)
-        comparable = sorted(k for k, v in pairs.items() if len(set(v)) > 1)
+        comparable = sorted(
+            (k for k, v in pairs.items() if len(set(v)) > 1), key=lambda k: (k[0], k[1] or 0)
+        )
         return self.pages.render(
             request,
             "runs.html",
