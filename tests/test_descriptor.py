@@ -343,5 +343,20 @@ def test_compact_style_risk_facts_and_actions_on_one_line() -> None:
 
 
 def test_descriptor_rejects_unknown_style() -> None:
-    with pytest.raises(ConfigError, match="style must be 'full' or 'compact'"):
+    with pytest.raises(ConfigError, match="style must be 'full', 'compact' or 'brief'"):
         HighwayDescriptor(style="short")  # type: ignore[arg-type]
+
+
+def test_brief_style_states_gaps_relative_speeds_and_ttc_without_ids() -> None:
+    text = HighwayDescriptor(style="brief").describe(busy_scene())
+    lines = text.description.splitlines()
+    assert lines[0] == "Lane 1 of 4 (0 leftmost), 23.4 m/s, level 5 of 5."
+    ahead = next(line for line in lines if line.startswith("Ahead:"))
+    # Bumper gap 31 - 5 m; 3.3 m/s slower; closing, so a time to collision.
+    assert ahead.startswith("Ahead: 26 m, rel -3.3 m/s, TTC 7.9 s")
+    assert "Right ahead: side by side." in lines
+    assert "vehicle" not in text.description.lower()
+    assert text.actions == actions_text(ALL_ACTIONS, compact=True)
+    assert text.key == HighwayDescriptor().describe(busy_scene()).key
+    one_lane = HighwayDescriptor(style="brief").describe(scene(car(0, 0, 0.0), [], lanes=1))
+    assert "Left: no lane." in one_lane.description and "Right: no lane." in one_lane.description

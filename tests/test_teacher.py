@@ -299,7 +299,7 @@ def test_constructor_rejects_bad_thresholds() -> None:
         TeacherDriver(horizon_s=0.0)
     with pytest.raises(ConfigError, match="cruise_speed_mps"):
         TeacherDriver(cruise_speed_mps=0.0)
-    with pytest.raises(ConfigError, match="reasoning must be 'full' or 'compact'"):
+    with pytest.raises(ConfigError, match="reasoning must be 'full', 'compact' or 'brief'"):
         TeacherDriver(reasoning="short")  # type: ignore[arg-type]
 
 
@@ -463,3 +463,22 @@ def test_teacher_drives_highway_fast() -> None:
         assert step.decision.action in step.scene.available_actions
         parsed = FinalLineDecoder().parse(step.decision.raw_text, step.scene.available_actions)
         assert parsed is step.decision.action
+
+
+@pytest.mark.parametrize("others", _COMPACT_SCENES)
+def test_brief_reasoning_is_one_line_of_verdicts_and_the_decision(
+    teacher: TeacherDriver, others: list[VehicleState]
+) -> None:
+    brief = TeacherDriver(reasoning="brief")
+    compact = TeacherDriver(reasoning="compact")
+    scene = make_scene(others)
+    assert brief.decide(scene).action is teacher.decide(scene).action
+    for action in scene.available_actions:
+        text = brief.explain(scene, action)
+        verdicts, decision = text.splitlines()
+        assert decision == f"{DECISION_PREFIX} {action.value}"
+        assert FinalLineDecoder().parse(text, scene.available_actions) is action
+        # The last verdict is the choice, named by its label.
+        assert action.name in verdicts.rsplit(". ", 1)[-1]
+        assert not any(ch.isdigit() for ch in verdicts)
+        assert len(text.split()) < 0.7 * len(compact.explain(scene, action).split())

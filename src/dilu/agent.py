@@ -152,6 +152,18 @@ class DriverAgent(Policy):
             return []
         return self.memory.search(key, k, scene=scene, min_score=self.min_recall_score)
 
+    def prompt(self, scene: Scene) -> list[Message]:
+        """The messages the LLM would be sent for ``scene`` now: described, recalled, laid out.
+
+        The same steps as `decide` on its LLM path, without asking the LLM and without
+        moving the per-episode state (the examples last shown, for ``sticky_margin``).
+        Distillation datasets (`dilu.distill`) use it so that a student is trained on
+        exactly the questions this agent asks.
+        """
+        text = self.descriptor.describe(scene)
+        recalled = self._shots(self.recall(scene, text.key))
+        return self.prompt_builder.build(text, self.examples(recalled))
+
     def decide(self, scene: Scene) -> Decision:
         """Describe ``scene``, recall, ask the LLM and decode its answer.
 

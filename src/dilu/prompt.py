@@ -16,6 +16,7 @@ from dilu.errors import ConfigError
 from dilu.types import Experience, Message, ScenarioText
 
 __all__ = [
+    "BRIEF_SYSTEM_PROMPT",
     "COMPACT_SYSTEM_PROMPT",
     "DEFAULT_SYSTEM_PROMPT",
     "PromptBuilder",
@@ -58,6 +59,13 @@ End your answer with one line of exactly this form:
 Compact questions list actions by id and label only, so their meanings are said here,
 once, where a prefix-caching backend processes them once per episode.
 """
+
+
+BRIEF_SYSTEM_PROMPT = f"""\
+You drive the ego car on a highway. Gaps are bumper to bumper, speeds relative to yours, \
+TTC is time to collision. Judge each option, choose, and end with "{DECISION_PREFIX} <id>"."""
+"""The system text for questions written by ``HighwayDescriptor(style="brief")``, the
+prompt a distilled model (`dilu.distill`) is trained and driven with."""
 
 
 class PromptBuilder:
@@ -180,25 +188,29 @@ def prompt_options(
     ``"full"`` is the default descriptor and prompt. ``"compact"`` pairs
     ``HighwayDescriptor(style="compact")`` with `COMPACT_SYSTEM_PROMPT` and
     re-describes recalled experiences compactly, so every question in the prompt
-    has the same short form. ``dilu drive --compact`` and the evaluation config's
-    ``description`` option use this. ``shot_order`` is `PromptBuilder`'s.
+    has the same short form. ``"brief"`` does the same with the brief style and
+    `BRIEF_SYSTEM_PROMPT`: the prompt distilled models are trained on.
+    ``dilu drive --description`` and the evaluation config's ``description``
+    option use this. ``shot_order`` is `PromptBuilder`'s.
 
     Raises:
-        ConfigError: ``description`` is neither ``"full"`` nor ``"compact"``.
+        ConfigError: ``description`` is not ``"full"``, ``"compact"`` or ``"brief"``.
     """
     from dilu.describe.highway import HighwayDescriptor
 
-    if description not in ("full", "compact"):
-        raise ConfigError(f"description must be 'full' or 'compact', got {description!r}")
-    compact = description == "compact"
+    systems = {
+        "full": DEFAULT_SYSTEM_PROMPT,
+        "compact": COMPACT_SYSTEM_PROMPT,
+        "brief": BRIEF_SYSTEM_PROMPT,
+    }
+    if description not in systems:
+        raise ConfigError(f"description must be 'full', 'compact' or 'brief', got {description!r}")
     return {
-        "descriptor": HighwayDescriptor(
-            risk_facts=risk_facts, style="compact" if compact else "full"
-        ),
+        "descriptor": HighwayDescriptor(risk_facts=risk_facts, style=description),  # type: ignore[arg-type]
         "prompt_builder": PromptBuilder(
-            system_prompt=COMPACT_SYSTEM_PROMPT if compact else DEFAULT_SYSTEM_PROMPT,
+            system_prompt=systems[description],
             intention=intention,
             shot_order=shot_order,
         ),
-        "redescribe_examples": compact,
+        "redescribe_examples": description != "full",
     }

@@ -17,7 +17,7 @@ from dilu.errors import DiLuError
 
 __all__ = ["main", "build_parser"]
 
-_COMMANDS = ("drive", "memory", "learn", "eval", "view")
+_COMMANDS = ("drive", "memory", "learn", "eval", "distill", "view")
 
 
 def build_parser() -> argparse.ArgumentParser:

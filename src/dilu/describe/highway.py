@@ -16,8 +16,9 @@ from dilu.types import Action, ScenarioText, Scene, VehicleState
 
 __all__ = ["DescriptionStyle", "HighwayDescriptor", "actions_text", "lane_words"]
 
-DescriptionStyle = Literal["full", "compact"]
-"""How `HighwayDescriptor` words a scene: ``"full"`` sentences or ``"compact"`` lines."""
+DescriptionStyle = Literal["full", "compact", "brief"]
+"""How `HighwayDescriptor` words a scene: ``"full"`` sentences, ``"compact"`` lines, or
+``"brief"`` lines of relative numbers (for a distilled model, `dilu.distill`)."""
 
 _ORDINALS = (
     "first",
@@ -150,6 +151,24 @@ def _risk_sentence(n: Neighbour) -> str:
     return f"{gap}, not closing ({_num(-n.closing_speed_mps, 1)} m/s opening)."
 
 
+def _brief_slot(ego: VehicleState, n: Neighbour | None) -> str:
+    """A neighbour as gap, speed relative to the ego, time to collision and manoeuvre."""
+    if n is None:
+        return "none."
+    if n.gap_m <= 0 and n.slot not in ("ahead", "behind"):
+        return "side by side."
+    v = n.vehicle
+    text = f"{_num(max(n.gap_m, 0.0), 0)} m, rel {_num(v.speed - ego.speed, 1)} m/s"
+    if n.ttc_s is not None and n.ttc_s < 20:
+        text += f", TTC {_num(n.ttc_s, 1)} s"
+    if abs(v.acceleration) >= 0.5:
+        text += f", acc {_num(v.acceleration, 1)}"
+    drift = _drift(v)
+    if drift is not None:
+        text += f", moving {drift}"
+    return text + "."
+
+
 class HighwayDescriptor(Descriptor):
     """Describes a highway scene the way the DiLu paper does, compactly.
 
@@ -174,7 +193,12 @@ class HighwayDescriptor(Descriptor):
         perception_distance: how far ahead and behind to look (m).
         risk_facts: also state gap, closing speed and time to collision per
             neighbour. The paper leaves these out, so the default is off.
-        style: ``"full"`` (default, sentences) or ``"compact"`` (short lines).
+        style: ``"full"`` (default, sentences), ``"compact"`` (short lines) or
+            ``"brief"``: one line per slot with the bumper gap, the speed relative
+            to the ego, the time to collision when under 20 s and any marked
+            acceleration (|a| >= 0.5 m/s²) or drift; no vehicle ids. The numbers a
+            decision turns on, in about half the compact style's tokens: the
+            question a distilled model (`dilu.distill`) is trained on.
 
     Raises:
         ConfigError: ``perception_distance`` is not a positive finite number, or
@@ -192,8 +216,8 @@ class HighwayDescriptor(Descriptor):
                 "perception_distance must be a positive number of metres, "
                 f"got {perception_distance!r}"
             )
-        if style not in ("full", "compact"):
-            raise ConfigError(f"style must be 'full' or 'compact', got {style!r}")
+        if style not in ("full", "compact", "brief"):
+            raise ConfigError(f"style must be 'full', 'compact' or 'brief', got {style!r}")
         self.perception_distance = float(perception_distance)
         self.risk_facts = risk_facts
         self.style: DescriptionStyle = style
@@ -211,8 +235,12 @@ class HighwayDescriptor(Descriptor):
             ConfigError: the ego's lane is not on the scene's road.
         """
         neighbours = find_neighbours(scene, self.perception_distance)
-        compact = self.style == "compact"
-        describe = self._compact_description if compact else self._description
+        compact = self.style != "full"
+        describe = {
+            "full": self._description,
+            "compact": self._compact_description,
+            "brief": self._brief_description,
+        }[self.style]
         return ScenarioText(
             description=describe(scene, neighbours),
             actions=actions_text(scene.available_actions, compact=compact),
@@ -241,6 +269,22 @@ class HighwayDescriptor(Descriptor):
             for slot in (ahead, behind):
                 said = self._compact_slot(neighbours[slot], reach)
                 lines.append(f"{_COMPACT_NAME[slot]}: {said}")
+        return "\n".join(lines)
+
+    def _brief_description(self, scene: Scene, neighbours: dict[Slot, Neighbour | None]) -> str:
+        ego = scene.ego
+        lines = [f"Lane {ego.lane} of {scene.lanes_count} (0 leftmost), {_num(ego.speed, 1)} m/s"]
+        level = scene.ego_speed_level
+        if scene.speed_levels and level is not None and 0 <= level < len(scene.speed_levels):
+            lines[0] += f", level {level + 1} of {len(scene.speed_levels)}"
+        drift = _drift(ego)
+        lines[0] += f", moving {drift}." if drift is not None else "."
+        for side, ahead, behind in _COMPACT_SIDES:
+            if slot_lane(scene, ahead) is None:
+                lines.append(f"{side}: no lane.")
+                continue
+            for slot in (ahead, behind):
+                lines.append(f"{_COMPACT_NAME[slot]}: {_brief_slot(ego, neighbours[slot])}")
         return "\n".join(lines)
 
     def _compact_slot(self, neighbour: Neighbour | None, reach: str) -> str:

@@ -296,6 +296,26 @@ class HighwayEnvironment(Environment):
             info=_json_safe({**info, "terminated": bool(terminated), "truncated": bool(truncated)}),
         )
 
+    def fork(self) -> HighwayEnvironment:
+        """An independent copy of this environment in its current state, for looking ahead.
+
+        Stepping the copy leaves this environment untouched; both continue the same
+        way from here. It is privileged access (the copy knows how every other vehicle
+        will move), meant for experts that write training data offline
+        (`dilu.distill.LookaheadPlanner`), never for a driver being evaluated.
+
+        Raises:
+            SimulatorError: no episode has started, or rendering is on (frames are
+                not copied).
+        """
+        import copy
+
+        if not self._started:
+            raise SimulatorError("fork() called before reset(); call reset(seed) first")
+        if self._render:
+            raise SimulatorError("fork() needs an environment made with render=False")
+        return copy.deepcopy(self)
+
     def render(self) -> np.ndarray:
         """Return the current frame as an RGB array of shape (H, W, 3).
 

@@ -31,7 +31,7 @@ from dilu.errors import (
 )
 from dilu.llm.base import LLMClient
 from dilu.llm.grammar import choice_grammar
-from dilu.llm.models import resolve_model_path
+from dilu.llm.models import check_gguf, resolve_model_files
 from dilu.types import Completion, GenerationSettings, Message
 
 __all__ = ["PLAIN_TEMPLATE_STOP", "LlamaCppClient", "PromptCacheInfo", "choice_grammar"]
@@ -184,6 +184,8 @@ class LlamaCppClient(LLMClient):
             file fails here rather than at the first decision; ``False`` defers it to the
             first request.
         verbose: let llama.cpp print its own logs to stderr.
+        lora: a GGUF LoRA adapter applied to the model at load (``dilu distill export``
+            writes one); a distilled model's name brings its own.
 
     Raises:
         ConfigError: a numeric setting is out of range or ``chat_format`` is unknown.
@@ -208,6 +210,7 @@ class LlamaCppClient(LLMClient):
         flash_attn: bool = False,
         preload: bool = True,
         verbose: bool = False,
+        lora: str | Path | None = None,
     ) -> None:
         for name, value in (("n_ctx", n_ctx), ("n_batch", n_batch), ("max_tokens", max_tokens)):
             if value < 1:
@@ -223,7 +226,10 @@ class LlamaCppClient(LLMClient):
             )
         if repeat_penalty <= 0:
             raise ConfigError(f"repeat_penalty must be > 0 (1.0 is none), got {repeat_penalty}")
-        self.model_path = resolve_model_path(model)
+        self.model_path, adapter = resolve_model_files(model)
+        if lora is not None:
+            adapter = check_gguf(lora)
+        self.lora_path: Path | None = adapter
         _require_llama_cpp()
         self.n_ctx = n_ctx
         self.n_threads = n_threads or os.cpu_count() or 1
@@ -243,6 +249,8 @@ class LlamaCppClient(LLMClient):
         self._formatter: _Formatter | None = None
         self._grammars: dict[str, Any] = {}
         self._name = self.model_path.name.removesuffix(".gguf")
+        if self.lora_path is not None:
+            self._name += "+" + self.lora_path.name.removesuffix(".gguf")
         self._folds_system = False
         if preload:
             self._load()
@@ -284,10 +292,36 @@ class LlamaCppClient(LLMClient):
 
     def count_tokens(self, messages: Sequence[Message]) -> int:
         """How many tokens the prompt for ``messages`` takes."""
+        return len(self.encode_prompt(messages))
+
+    def encode_prompt(self, messages: Sequence[Message]) -> list[int]:
+        """The token ids this client feeds the model for ``messages`` (template and BOS too)."""
         with self._lock:
             self._load()
             assert self._formatter is not None
-            return len(self._tokenize(self._formatter(self._prepare(messages)).prompt))
+            return self._tokenize(self._formatter(self._prepare(messages)).prompt)
+
+    def decode_tokens(self, tokens: Sequence[int]) -> str:
+        """The text of token ids under this model's vocabulary (special tokens spelled out)."""
+        with self._lock:
+            llama = self._load()
+            return bytes(llama.detokenize(list(tokens), special=True)).decode(
+                "utf-8", errors="replace"
+            )
+
+    def encode_answer(self, text: str) -> list[int]:
+        """The token ids of an answer as the model should generate it, end-of-turn included.
+
+        Fine-tuning (`dilu.distill`) trains on exactly these after `encode_prompt`'s,
+        so the trained model ends its answers where this client stops reading them.
+        """
+        with self._lock:
+            llama = self._load()
+            tokens: list[int] = llama.tokenize(text.encode("utf-8"), add_bos=False, special=False)
+            eos = llama.token_eos()
+            if eos != -1:
+                tokens.append(eos)
+            return tokens
 
     def complete(
         self, messages: Sequence[Message], settings: GenerationSettings | None = None
@@ -436,6 +470,7 @@ class LlamaCppClient(LLMClient):
                 flash_attn=self.flash_attn,
                 seed=self.seed,
                 verbose=self.verbose,
+                lora_path=str(self.lora_path) if self.lora_path is not None else None,
             )
         except (ValueError, RuntimeError) as exc:
             raise ModelFileError(

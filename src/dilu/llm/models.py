@@ -25,13 +25,16 @@ from dilu.errors import MissingDependencyError, ModelFileError
 
 __all__ = [
     "DEFAULT_MODEL",
+    "DISTILLED_MODELS",
     "MODEL_DIR_ENV",
     "PACKAGED_MODELS",
+    "DistilledModel",
     "PackagedModel",
     "check_gguf",
     "default_model_path",
     "model_cache_dir",
     "packaged_model_path",
+    "resolve_model_files",
     "resolve_model_path",
 ]
 
@@ -354,6 +357,62 @@ def default_model_path() -> Path:
         ModelFileError: its file is missing or corrupt.
     """
     return packaged_model_path(DEFAULT_MODEL)
+
+
+@dataclass(frozen=True)
+class DistilledModel:
+    """A packaged model fine-tuned to drive: a base model and a LoRA adapter shipped with dilu.
+
+    Attributes:
+        name: the name dilu uses for it (``--model NAME``).
+        base: the `PACKAGED_MODELS` name of the base model.
+        adapter: the adapter's file name in ``dilu/llm/adapters/``; its record (recipe,
+            hashes, measurements) sits beside it as ``<name>.json``.
+        description: one line for listings and docs.
+    """
+
+    name: str
+    base: str
+    adapter: str
+    description: str
+
+    def files(self) -> tuple[Path, Path]:
+        """The base model's file and the adapter's, both checked.
+
+        Raises:
+            ModelFileError: the base model's package is missing or an adapter file is damaged.
+        """
+        adapter = Path(__file__).with_name("adapters") / self.adapter
+        return packaged_model_path(self.base), check_gguf(adapter)
+
+
+DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
+    {
+        m.name: m
+        for m in (
+            DistilledModel(
+                name="smollm2-135m-driver",
+                base="smollm2-135m",
+                adapter="smollm2-135m-driver.gguf",
+                description="SmolLM2-135M with the distilled driving adapter (docs/distill.md)",
+            ),
+        )
+        if (Path(__file__).with_name("adapters") / m.adapter).is_file()
+    }
+)
+"""Distilled models whose adapters this installation ships (see docs/distill.md)."""
+
+
+def resolve_model_files(model: str | Path | None) -> tuple[Path, Path | None]:
+    """Turn a model argument into a checked GGUF path and, for a distilled model, its adapter.
+
+    Raises:
+        ModelFileError: the name or path does not give a usable GGUF file.
+        MissingDependencyError: the default model's package is not installed.
+    """
+    if isinstance(model, str) and model in DISTILLED_MODELS:
+        return DISTILLED_MODELS[model].files()
+    return resolve_model_path(model), None
 
 
 def resolve_model_path(model: str | Path | None) -> Path:

@@ -38,7 +38,7 @@ from dilu.types import Action, Decision, DecisionPath, DecodeStatus, Scene
 
 __all__ = ["Caution", "ReasoningStyle", "SafetyAssessment", "TeacherDriver"]
 
-ReasoningStyle = Literal["full", "compact"]
+ReasoningStyle = Literal["full", "compact", "brief"]
 """How the teacher words its reasoning: full sentences, or one terse line per option."""
 
 _LANE_CHANGES = (Action.LANE_LEFT, Action.LANE_RIGHT)
@@ -209,7 +209,10 @@ class TeacherDriver(Policy):
             numbers in one terse line per option, actions named by their labels
             (``IDLE``, ``LANE_LEFT``, ...) as compact scene descriptions list them;
             about half the tokens, so an LLM that copies the length of its few-shot
-            examples generates about half as many.
+            examples generates about half as many. ``"brief"``: only the verdict on
+            each option and the choice, on one line, with no numbers or reasons
+            (about 30 tokens): the answer a distilled student learns to write when
+            its question states the numbers (`dilu.distill`).
 
     Raises:
         ConfigError: a parameter is out of range.
@@ -310,9 +313,9 @@ class TeacherDriver(Policy):
         self.sight_check = sight_check
         self.perception_distance = perception_distance
         self.time_step_s = time_step_s
-        if reasoning not in ("full", "compact"):
+        if reasoning not in ("full", "compact", "brief"):
             raise ConfigError(
-                f"TeacherDriver reasoning must be 'full' or 'compact', got {reasoning!r}"
+                f"TeacherDriver reasoning must be 'full', 'compact' or 'brief', got {reasoning!r}"
             )
         self.reasoning: ReasoningStyle = reasoning
 
@@ -634,7 +637,7 @@ class TeacherDriver(Policy):
         settling = ego_target_lane(scene)
         options: dict[Action, _Option] = {}
         # The written reasoning quotes the assessments' reasons; compact text wants them short.
-        brief = self.reasoning == "compact"
+        brief = self.reasoning != "full"
         keep_prospect = self._prospect(scene, Action.IDLE)
         for action in available:
             assessment = self._assess(scene, action, brief=brief)
@@ -749,24 +752,23 @@ class TeacherDriver(Policy):
         `_conclusion_verdict`) in their own words (`_WORDS`). Full sentences start with
         the ego's lane and speed; compact lines leave those to the question.
         """
-        compact = self.reasoning == "compact"
+        compact = self.reasoning != "full"
+        brief = self.reasoning == "brief"
         words = _WORDS[self.reasoning]
         said: set[str] = set()
 
         def say(verdict: _Verdict, **fields: object) -> str:
             kind, values, reason = verdict
             if reason is not None:
-                values = {**values, "because": _because(reason, said, compact)}
+                values = {**values, "because": "" if brief else _because(reason, said, compact)}
             return words[kind].format(**values, **fields)
 
-        lines = (
-            [self._ahead_compact(analysis)]
-            if compact
-            else [
-                self._ego_sentence(analysis),
-                self._ahead_sentence(analysis),
-            ]
-        )
+        if brief:
+            lines = []
+        elif compact:
+            lines = [self._ahead_compact(analysis)]
+        else:
+            lines = [self._ego_sentence(analysis), self._ahead_sentence(analysis)]
         first, then = self._keep_verdict(analysis)
         keep = say(first)
         lines.append(keep if then is None else say(then, first=keep))
@@ -777,6 +779,8 @@ class TeacherDriver(Policy):
                 lines.append(say(verdict, side=side, label=change.name))
         verb = action.name if compact else _VERB[action]
         lines.append(say(self._conclusion_verdict(analysis, action, said), verb=verb))
+        if brief:
+            lines = [" ".join(lines)]
         lines.append(f"{DECISION_PREFIX} {action.value}")
         return "\n".join(lines)
 
@@ -964,6 +968,29 @@ _WORDS: dict[str, dict[str, str]] = {
         "chosen_least_risky": "All risky; {name} leaves the most room.",
         "chosen_unsafe_again": "So {name}, although unsafe.",
         "chosen_unsafe": "So {name}, although {reason}.",
+        "chosen": "So {name}.",
+    },
+    "brief": {
+        "faster_safe": "FASTER safe.",
+        "top_speed_safe": "Top speed, IDLE safe.",
+        "faster_outruns_sight": "FASTER outruns my view, IDLE safe.",
+        "faster_headway": "FASTER too close, IDLE safe.",
+        "idle_unsafe": "IDLE unsafe",
+        "top_speed_headway": "IDLE too close",
+        "no_headway": "FASTER and IDLE too close",
+        "then_slower_unsafe": "{first}, SLOWER unsafe too.",
+        "then_slow_down": "{first}, so SLOWER.",
+        "change_impossible": "{label} impossible.",
+        "change_unsafe": "{label} unsafe.",
+        "change_wait": "{label} waits.",
+        "change_unblocks": "{label} unblocks.",
+        "change_risky": "{label} risky.",
+        "change_gains": "{label} gains.",
+        "change_gains_little": "{label} gains little.",
+        "chosen_unavailable": "{name} unavailable, yet chosen.",
+        "chosen_least_risky": "All risky; {name} leaves most room.",
+        "chosen_unsafe_again": "So {name}, though unsafe.",
+        "chosen_unsafe": "So {name}, though unsafe.",
         "chosen": "So {name}.",
     },
 }

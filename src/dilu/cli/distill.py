@@ -1,0 +1,269 @@
+"""``dilu distill``: build a distillation dataset, fine-tune a small model on it, export it."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+from dilu.errors import ConfigError
+
+__all__ = ["register"]
+
+
+def _seed_range(text: str) -> list[int]:
+    """``A-B`` (both included) or ``A,B,C``."""
+    try:
+        if "-" in text:
+            a, b = (int(x) for x in text.split("-", 1))
+            if b < a:
+                raise ValueError
+            return list(range(a, b + 1))
+        return [int(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not a seed list: use A-B (both included) or A,B,C"
+        ) from None
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    """Add ``dilu distill`` and its sub-commands."""
+    p = sub.add_parser(
+        "distill",
+        help="train a small model to drive (System I): dataset, training, export",
+        description="Distil an expert into a small model. See docs/distill.md.",
+    )
+    actions = p.add_subparsers(dest="distill_command", metavar="ACTION", required=True)
+
+    ds = actions.add_parser(
+        "dataset",
+        help="write chat samples: the agent's questions, answered by an expert or a memory",
+    )
+    ds.add_argument("out", type=Path, help="the dataset folder to write")
+    ds.add_argument(
+        "--seeds", type=_seed_range, default=None, help="expert episodes, e.g. 10000-10199"
+    )
+    ds.add_argument(
+        "--validation-seeds",
+        type=_seed_range,
+        default=[],
+        help="expert episodes held out for validation, e.g. 10900-10919",
+    )
+    ds.add_argument(
+        "--expert",
+        choices=["teacher", "lookahead"],
+        default="teacher",
+        help="teacher: the rule-based driver; lookahead: tries each action in copies of "
+        "the simulator (privileged, offline only)",
+    )
+    ds.add_argument("--horizon", type=int, default=4, help="lookahead decisions (default 4)")
+    ds.add_argument(
+        "--memory",
+        type=Path,
+        action="append",
+        default=[],
+        help="a memory store whose experiences become samples too (repeatable)",
+    )
+    ds.add_argument("--setting", action="append", default=None, help="setting(s) to drive")
+    ds.add_argument("--few-shot", type=int, default=0, help="examples in each prompt (default 0)")
+    ds.add_argument(
+        "--description",
+        choices=["full", "compact", "brief"],
+        default="brief",
+        help="question style (default brief)",
+    )
+    ds.add_argument(
+        "--answer",
+        choices=["full", "compact", "brief"],
+        default="brief",
+        help="the teacher's reasoning style for answers (default brief)",
+    )
+    ds.add_argument(
+        "--explore",
+        type=float,
+        default=0.1,
+        help="chance per decision that the car takes a random action (default 0.1)",
+    )
+    ds.add_argument("--max-steps", type=int, default=None)
+    ds.add_argument(
+        "--base", default="smollm2-135m", help="the student model the questions are for"
+    )
+    ds.set_defaults(func=_dataset)
+
+    tr = actions.add_parser("train", help="fine-tune a packaged model (LoRA) on a dataset")
+    tr.add_argument("dataset", type=Path)
+    tr.add_argument("out", type=Path, help="the run folder (a rerun resumes it)")
+    tr.add_argument("--base", default="smollm2-135m", help="packaged model name or GGUF path")
+    tr.add_argument("--rank", type=int, default=16, help="LoRA rank; 0: full fine-tuning")
+    tr.add_argument("--alpha", type=int, default=32)
+    tr.add_argument("--lr", type=float, default=5e-4)
+    tr.add_argument("--epochs", type=float, default=1.0)
+    tr.add_argument("--batch", type=int, default=8, help="samples per optimizer step")
+    tr.add_argument("--micro-batch", type=int, default=8, help="samples per forward pass")
+    tr.add_argument("--max-samples", type=int, default=None)
+    tr.add_argument("--max-length", type=int, default=1024)
+    tr.add_argument("--seed", type=int, default=0)
+    tr.add_argument("--threads", type=int, default=None)
+    tr.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
+    tr.add_argument("--checkpoint-every", type=int, default=10)
+    tr.add_argument("--init", type=Path, default=None, help="start from this run's adapter")
+    tr.set_defaults(func=_train)
+
+    ex = actions.add_parser(
+        "export", help="convert a trained run to a GGUF LoRA adapter and check it agrees"
+    )
+    ex.add_argument("run", type=Path, help="a run folder written by 'dilu distill train'")
+    ex.add_argument("out", type=Path, help="the .gguf adapter to write")
+    ex.add_argument(
+        "--check", type=int, default=40, help="validation prompts to compare torch and GGUF on"
+    )
+    ex.add_argument("--dataset", type=Path, default=None, help="default: the run's dataset")
+    ex.set_defaults(func=_export)
+
+
+def _dataset(args: argparse.Namespace) -> int:
+    from dilu.agent import DriverAgent
+    from dilu.distill.dataset import (
+        DistillSample,
+        check_seeds,
+        expert_samples,
+        memory_samples,
+        write_dataset,
+    )
+    from dilu.envs.highway import HighwayEnvironment
+    from dilu.llm.llama_cpp import LlamaCppClient
+    from dilu.memory.faiss_store import FaissMemoryStore
+    from dilu.policy import Policy
+    from dilu.progress import Progress
+    from dilu.prompt import prompt_options
+    from dilu.reflect.teacher import TeacherDriver
+
+    if args.seeds is None and not args.memory:
+        raise ConfigError("give --seeds (expert episodes) or --memory (stores), or both")
+    seeds = check_seeds(args.seeds or [], "dataset")
+    held = check_seeds(args.validation_seeds, "validation")
+    if not 0 <= args.explore < 1:
+        raise ConfigError(f"--explore must be a probability below 1, got {args.explore}")
+    if args.few_shot < 0:
+        raise ConfigError(f"--few-shot must be >= 0, got {args.few_shot}")
+    if args.out.exists() and (args.out / "dataset.json").exists():
+        raise ConfigError(f"{args.out} already holds a dataset; pass a new folder")
+    memories = [FaissMemoryStore.open(m) for m in args.memory]
+    recall = memories[0] if memories and args.few_shot else None
+    # The student's client: it formats nothing here and loads its model only when asked.
+    agent = DriverAgent(
+        LlamaCppClient(args.base, preload=False),
+        recall,
+        few_shot=args.few_shot,
+        **prompt_options(args.description, risk_facts=args.description == "brief"),
+    )
+    explainer = TeacherDriver(reasoning=args.answer)
+    settings = args.setting or ["lane-4-density-2"]
+
+    def samples() -> Iterator[DistillSample]:
+        for store in memories:
+            yield from memory_samples(agent, store, explainer=explainer)
+        episodes = seeds + held
+        if not episodes:
+            return
+        with Progress(len(episodes) * len(settings), label="episodes") as bar:
+            for setting in settings:
+                env = HighwayEnvironment(setting)
+                with env:
+                    teacher = TeacherDriver()
+                    expert: Policy = teacher
+                    if args.expert == "lookahead":
+                        from dilu.distill.experts import LookaheadPlanner
+
+                        expert = LookaheadPlanner(env, teacher, horizon=args.horizon)
+                    yield from expert_samples(  # noqa: B023 - consumed here, at once
+                        agent,
+                        expert,
+                        explainer,
+                        env,
+                        episodes,
+                        source=args.expert,
+                        explore=args.explore,
+                        max_steps=args.max_steps,
+                        progress=lambda done, total: bar.advance(),
+                    )
+
+    recipe = {
+        "command": "dilu distill dataset",
+        "expert": args.expert,
+        "horizon": args.horizon if args.expert == "lookahead" else None,
+        "seeds": f"{min(seeds)}-{max(seeds)} ({len(seeds)})" if seeds else None,
+        "validation_seeds": held,
+        "memories": [str(m) for m in args.memory],
+        "settings": settings,
+        "few_shot": args.few_shot,
+        "description": args.description,
+        "answer": args.answer,
+        "explore": args.explore,
+    }
+    report = write_dataset(args.out, samples(), held, recipe=recipe)
+    for split, info in report.splits.items():
+        balance = ", ".join(f"{a} {n}" for a, n in info.actions.items())
+        print(f"{split}: {info.samples} samples from {info.seeds} seeds ({balance})")
+    print(f"dropped {report.duplicates_dropped} repeated prompts; wrote {args.out}")
+    return 0
+
+
+def _train(args: argparse.Namespace) -> int:
+    from dilu.distill.train import TrainingConfig, train
+    from dilu.progress import Progress
+
+    try:
+        config = TrainingConfig(
+            base_model=args.base,
+            lora_rank=args.rank,
+            lora_alpha=args.alpha,
+            learning_rate=args.lr,
+            epochs=args.epochs,
+            batch_size=args.batch,
+            micro_batch=min(args.micro_batch, args.batch),
+            max_samples=args.max_samples,
+            max_length=args.max_length,
+            seed=args.seed,
+            threads=args.threads,
+            device=args.device,
+            checkpoint_every=args.checkpoint_every,
+            init_adapter=str(args.init) if args.init else None,
+        )
+    except ValueError as exc:
+        raise ConfigError(f"bad training option: {exc}") from None
+    bar: Progress | None = None
+
+    def on_step(entry, total):  # type: ignore[no-untyped-def]
+        nonlocal bar
+        if bar is None:
+            bar = Progress(total, label="steps", done=entry.step - 1)
+        bar.advance()
+        if entry.step % 10 == 0:
+            bar.print(f"step {entry.step}/{total}: loss {entry.loss:.3f}")
+
+    try:
+        report = train(args.dataset, args.out, config, on_step=on_step)
+    finally:
+        if bar is not None:
+            bar.close()
+    print(
+        f"trained {report.steps} steps on {report.samples} samples in "
+        f"{report.train_seconds / 60:.1f} min: loss {report.first_loss:.3f} -> "
+        f"{report.final_loss:.3f}, validation {report.validation_loss}; "
+        f"adapter in {report.adapter_dir}"
+    )
+    return 0
+
+
+def _export(args: argparse.Namespace) -> int:
+    from dilu.distill.export import check_agreement, export_adapter
+
+    record = export_adapter(args.run, args.out)
+    print(f"wrote {args.out} ({record.bytes / 1e6:.1f} MB, sha256 {record.sha256[:12]})")
+    if args.check:
+        agreement = check_agreement(args.run, args.out, dataset=args.dataset, limit=args.check)
+        print(json.dumps(agreement.model_dump(), indent=2), file=sys.stdout)
+    return 0

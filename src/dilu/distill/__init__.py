@@ -1,0 +1,39 @@
+"""System I: distil an expert (the teacher, a look-ahead planner, a memory) into a small model.
+
+`expert_samples` and `memory_samples` turn expert rollouts and stored experiences into
+chat samples whose prompts are exactly the questions a `DriverAgent` asks;
+`write_dataset` splits them by seed and writes chat-format JSON Lines; `train`
+fine-tunes a packaged GGUF model on them (LoRA, resumable); `export_adapter` turns the
+result into a GGUF LoRA adapter that `LlamaCppClient(lora=...)` applies at load.
+docs/distill.md has the measured recipe.
+"""
+
+from __future__ import annotations
+
+from dilu.distill.dataset import (
+    DATASET_FILE,
+    SPLIT_FILES,
+    DatasetReport,
+    DistillSample,
+    expert_samples,
+    memory_samples,
+    read_samples,
+    write_dataset,
+)
+from dilu.distill.experts import LookaheadPlanner
+from dilu.distill.train import TrainingConfig, TrainingReport, train
+
+__all__ = [
+    "DATASET_FILE",
+    "SPLIT_FILES",
+    "DatasetReport",
+    "DistillSample",
+    "LookaheadPlanner",
+    "TrainingConfig",
+    "TrainingReport",
+    "expert_samples",
+    "memory_samples",
+    "read_samples",
+    "train",
+    "write_dataset",
+]

@@ -1,0 +1,350 @@
+"""Distillation datasets: the questions `DriverAgent` asks, answered by an expert or a memory.
+
+Each sample is one decision as a chat: the agent's own prompt for a scene (its system
+text, the recalled examples when ``few_shot`` > 0, the question), and an answer that
+reasons briefly and ends in the decision line. Samples come from expert rollouts on
+chosen seeds and from memory stores (seeds, success memories, corrections). They are
+split into train and validation by seed, so no episode feeds both, de-duplicated by
+prompt, and written as chat-format JSON Lines (the ``messages`` layout that common
+fine-tuning tools read).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+from collections import Counter
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from dilu.config import PROTOCOL_SEEDS
+from dilu.errors import ConfigError
+from dilu.types import Action, Experience, Message, Scene
+
+if TYPE_CHECKING:
+    from dilu.agent import DriverAgent
+    from dilu.envs.base import Environment
+    from dilu.policy import Policy
+    from dilu.reflect.teacher import TeacherDriver
+
+__all__ = [
+    "DATASET_FILE",
+    "SPLIT_FILES",
+    "DatasetReport",
+    "DistillSample",
+    "Split",
+    "expert_samples",
+    "memory_samples",
+    "read_samples",
+    "write_dataset",
+]
+
+Split = Literal["train", "validation"]
+
+SPLIT_FILES: dict[Split, str] = {"train": "train.jsonl", "validation": "validation.jsonl"}
+"""The file of each split inside a dataset folder."""
+
+DATASET_FILE = "dataset.json"
+"""The dataset folder's report: how it was made and what it holds."""
+
+ProgressCallback = Callable[[int, int], None]
+
+
+class DistillSample(BaseModel):
+    """One decision as a chat sample: the prompt messages and the answer to learn.
+
+    Attributes:
+        messages: the prompt exactly as the agent sends it (system, examples, question).
+        answer: the assistant's reply: brief reasoning ending in the decision line.
+        action: the decision the answer ends in.
+        available: the actions the question offers.
+        source: ``teacher``, ``lookahead`` (an expert's rollout) or ``memory``.
+        seed: the episode seed the scene comes from (``None`` when unknown).
+        step: the decision index within that episode.
+        setting: the environment setting.
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    messages: list[Message]
+    answer: str
+    action: Action
+    available: list[Action]
+    source: str
+    seed: int | None = None
+    step: int | None = None
+    setting: str | None = None
+
+    def prompt_digest(self) -> str:
+        """A digest of the prompt, the key samples are de-duplicated by."""
+        text = "\x1e".join(f"{m.role}\x1f{m.content}" for m in self.messages)
+        return hashlib.sha256(text.encode()).hexdigest()[:24]
+
+    def to_chat(self) -> dict[str, object]:
+        """The sample as a ``{"messages": [...], "meta": {...}}`` JSON object."""
+        messages = [{"role": m.role, "content": m.content} for m in self.messages]
+        messages.append({"role": "assistant", "content": self.answer})
+        meta = {
+            "action": self.action.name,
+            "available": [a.name for a in self.available],
+            "source": self.source,
+            "seed": self.seed,
+            "step": self.step,
+            "setting": self.setting,
+        }
+        return {"messages": messages, "meta": meta}
+
+    @classmethod
+    def from_chat(cls, data: dict[str, object]) -> DistillSample:
+        """Read a sample written by `to_chat`.
+
+        Raises:
+            ConfigError: the object is not such a sample.
+        """
+        try:
+            raw = data["messages"]
+            meta = data.get("meta") or {}
+            if not isinstance(raw, list) or not raw or not isinstance(meta, dict):
+                raise TypeError("messages must be a non-empty list and meta an object")
+            *prompt, last = raw
+            if last.get("role") != "assistant":
+                raise TypeError("the last message must be the assistant's answer")
+            return cls(
+                messages=[Message.model_validate(m) for m in prompt],
+                answer=last["content"],
+                action=Action[str(meta["action"])],
+                available=[Action[str(a)] for a in meta["available"]],
+                source=str(meta.get("source", "unknown")),
+                seed=meta.get("seed"),
+                step=meta.get("step"),
+                setting=meta.get("setting"),
+            )
+        except (KeyError, TypeError, ValidationError, AttributeError) as exc:
+            raise ConfigError(f"not a distillation sample: {exc}") from exc
+
+
+class SplitReport(BaseModel):
+    """What one split holds."""
+
+    model_config = ConfigDict(extra="forbid")
+    samples: int
+    seeds: int
+    actions: dict[str, int]
+    sources: dict[str, int]
+
+
+class DatasetReport(BaseModel):
+    """``dataset.json``: how a dataset was made and what each split holds.
+
+    Attributes:
+        splits: per split, samples, seeds, and the action and source balance.
+        duplicates_dropped: samples whose prompt repeated an earlier one's.
+        recipe: the options the dataset was built with (free-form, for the record).
+    """
+
+    model_config = ConfigDict(extra="forbid")
+    splits: dict[str, SplitReport]
+    duplicates_dropped: int = 0
+    recipe: dict[str, object] = Field(default_factory=dict)
+
+
+def check_seeds(seeds: Iterable[int], what: str) -> list[int]:
+    """``seeds`` as a list, refusing the protocol's evaluation seeds.
+
+    Raises:
+        ConfigError: a seed is negative or one of `dilu.config.PROTOCOL_SEEDS`.
+    """
+    out = [int(s) for s in seeds]
+    bad = [s for s in out if s < 0]
+    if bad:
+        raise ConfigError(f"{what} seeds must be >= 0, got {bad[0]}")
+    overlap = sorted(set(out) & set(PROTOCOL_SEEDS))
+    if overlap:
+        raise ConfigError(
+            f"{what} seeds {overlap} are evaluation seeds (dilu.config.PROTOCOL_SEEDS); "
+            "training on them spoils the evaluation. Pick other seeds"
+        )
+    return out
+
+
+def expert_samples(
+    agent: DriverAgent,
+    expert: Policy,
+    explainer: TeacherDriver,
+    env: Environment,
+    seeds: Sequence[int],
+    *,
+    source: str,
+    explore: float = 0.0,
+    explore_seed: int = 0,
+    max_steps: int | None = None,
+    progress: ProgressCallback | None = None,
+) -> Iterator[DistillSample]:
+    """Samples from ``expert`` driving ``env``: the agent's prompt, the expert's answer.
+
+    Each visited scene becomes a sample whose prompt is ``agent.prompt(scene)`` and
+    whose answer is ``explainer``'s reasoning for the expert's action. With
+    ``explore`` > 0 the car sometimes takes a random available action instead of the
+    expert's (the sample still teaches the expert's), so the data also covers the
+    scenes a student reaches after its own mistakes.
+
+    Args:
+        agent: the agent whose questions the samples ask (descriptor, prompt, memory).
+        expert: the driver whose decisions the samples teach.
+        explainer: writes the answer's reasoning for the expert's action.
+        env: the environment; reset with each seed.
+        seeds: the episodes to drive (never the protocol seeds).
+        source: recorded with each sample.
+        explore: the chance per decision of taking a random action instead.
+        explore_seed: seeds the exploration draws.
+        max_steps: stop each episode after this many decisions.
+        progress: called with (episodes done, episodes in all) after each episode.
+    """
+    if not 0.0 <= explore < 1.0:
+        raise ConfigError(f"explore must be a probability below 1, got {explore}")
+    seeds = check_seeds(seeds, "expert")
+    rng = random.Random(explore_seed)
+    limit = max_steps if max_steps is not None else env.max_decisions
+    for done, seed in enumerate(seeds):
+        scene: Scene = env.reset(seed)
+        agent.reset()
+        expert.reset()
+        step = 0
+        while limit is None or step < limit:
+            action = expert.decide(scene).action
+            messages = agent.prompt(scene)
+            yield DistillSample(
+                messages=messages,
+                answer=explainer.explain(scene, action),
+                action=action,
+                available=sorted(scene.available_actions),
+                source=source,
+                seed=seed,
+                step=step,
+                setting=env.setting_name,
+            )
+            taken = action
+            if explore and rng.random() < explore:
+                taken = rng.choice(sorted(scene.available_actions))
+            outcome = env.step(taken)
+            step += 1
+            if outcome.crashed or outcome.done:
+                break
+            scene = outcome.scene
+        if progress is not None:
+            progress(done + 1, len(seeds))
+
+
+def memory_samples(
+    agent: DriverAgent,
+    experiences: Iterable[Experience],
+    *,
+    explainer: TeacherDriver | None = None,
+) -> Iterator[DistillSample]:
+    """Samples from stored experiences that carry their scene.
+
+    The prompt is the agent's for the experience's scene; the answer is the stored
+    reasoning, or, with ``explainer``, its reasoning for the stored action in the
+    explainer's style (so every answer has the same form while the memory's
+    decision, a correction's included, is what is taught). Experiences without a
+    scene are skipped: the agent's question cannot be rebuilt for them.
+    """
+    for exp in experiences:
+        if exp.scene is None or exp.action not in exp.scene.available_actions:
+            continue
+        answer = explainer.explain(exp.scene, exp.action) if explainer else exp.reasoning
+        yield DistillSample(
+            messages=agent.prompt(exp.scene),
+            answer=answer.strip(),
+            action=exp.action,
+            available=sorted(exp.scene.available_actions),
+            source=f"memory-{exp.kind.value}",
+            seed=exp.provenance.seed,
+            step=exp.provenance.frame,
+            setting=exp.provenance.setting,
+        )
+
+
+def write_dataset(
+    folder: Path,
+    samples: Iterable[DistillSample],
+    validation_seeds: Iterable[int],
+    *,
+    recipe: dict[str, object] | None = None,
+) -> DatasetReport:
+    """Split ``samples`` by seed, drop repeated prompts, and write the dataset folder.
+
+    A sample whose seed is in ``validation_seeds`` goes to validation, any other to
+    train. Each split file is written aside and renamed into place, and
+    ``dataset.json`` last, so a folder with a report always holds complete splits.
+
+    Raises:
+        ConfigError: ``folder`` is a file, or no sample reaches the train split.
+    """
+    from dilu._io import atomic_write
+
+    if folder.is_file():
+        raise ConfigError(f"{folder} is a file; pass a folder for the dataset")
+    folder.mkdir(parents=True, exist_ok=True)
+    held_out = set(validation_seeds)
+    seen: set[str] = set()
+    splits: dict[Split, list[DistillSample]] = {"train": [], "validation": []}
+    dropped = 0
+    for sample in samples:
+        digest = sample.prompt_digest()
+        if digest in seen:
+            dropped += 1
+            continue
+        seen.add(digest)
+        splits["validation" if sample.seed in held_out else "train"].append(sample)
+    if not splits["train"]:
+        raise ConfigError("no sample reached the train split; give seeds outside validation")
+    for split, items in splits.items():
+        with atomic_write(folder / SPLIT_FILES[split]) as f:
+            for sample in items:
+                f.write(json.dumps(sample.to_chat(), ensure_ascii=False).encode() + b"\n")
+    report = DatasetReport(
+        splits={split: _split_report(items) for split, items in splits.items()},
+        duplicates_dropped=dropped,
+        recipe=recipe or {},
+    )
+    with atomic_write(folder / DATASET_FILE) as f:
+        f.write(report.model_dump_json(indent=2).encode())
+    return report
+
+
+def _split_report(items: Sequence[DistillSample]) -> SplitReport:
+    return SplitReport(
+        samples=len(items),
+        seeds=len({s.seed for s in items}),
+        actions=dict(sorted(Counter(s.action.name for s in items).items())),
+        sources=dict(sorted(Counter(s.source for s in items).items())),
+    )
+
+
+def read_samples(folder: Path, split: Split) -> list[DistillSample]:
+    """The samples of one split of a dataset folder.
+
+    Raises:
+        ConfigError: the folder holds no such split, or a line is not a sample
+            (the message names the line).
+    """
+    path = folder / SPLIT_FILES[split]
+    if not path.is_file():
+        raise ConfigError(
+            f"{folder} holds no {split} split ({SPLIT_FILES[split]}); build one with "
+            "'dilu distill dataset'"
+        )
+    out = []
+    with open(path, encoding="utf-8") as f:
+        for number, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                out.append(DistillSample.from_chat(json.loads(line)))
+            except (json.JSONDecodeError, ConfigError) as exc:
+                raise ConfigError(f"{path} line {number}: {exc}") from None
+    return out

@@ -1,0 +1,103 @@
+"""Distillation datasets: the agent's own questions, the expert's answers, split by seed."""
+
+import json
+
+import pytest
+
+from dilu.agent import DriverAgent
+from dilu.config import PROTOCOL_SEEDS
+from dilu.decode import FinalLineDecoder
+from dilu.distill import expert_samples, memory_samples, read_samples, write_dataset
+from dilu.envs.highway import HighwayEnvironment
+from dilu.errors import ConfigError
+from dilu.memory import load_seed_experiences
+from dilu.prompt import prompt_options
+from dilu.reflect.teacher import TeacherDriver
+from dilu.testing import ScriptedLLM
+
+
+def _agent(llm=None):
+    return DriverAgent(
+        llm or ScriptedLLM(["Final decision: 1"]),
+        None,
+        few_shot=0,
+        **prompt_options("brief", risk_facts=True),
+    )
+
+
+@pytest.fixture(scope="module")
+def samples():
+    teacher = TeacherDriver()
+    with HighwayEnvironment("lane-4-density-2") as env:
+        return list(
+            expert_samples(
+                _agent(),
+                teacher,
+                TeacherDriver(reasoning="brief"),
+                env,
+                [3000, 3001],
+                source="teacher",
+                max_steps=4,
+            )
+        )
+
+
+def test_each_prompt_is_what_the_agent_sends(samples):
+    llm = ScriptedLLM(["Final decision: 1"] * 4)
+    agent = _agent(llm)
+    with HighwayEnvironment("lane-4-density-2") as env:
+        scene = env.reset(3000)
+        decision = agent.decide(scene)
+    first = samples[0]
+    assert first.seed == 3000 and first.step == 0
+    assert first.messages == decision.prompt
+    assert first.available == sorted(scene.available_actions)
+
+
+def test_answers_are_brief_and_end_in_the_experts_decision(samples):
+    decoder = FinalLineDecoder()
+    for s in samples:
+        assert decoder.parse(s.answer, s.available) is s.action
+        assert len(s.answer.split()) < 30 and s.answer.count("\n") == 1
+
+
+def test_split_by_seed_dedupe_and_balance(tmp_path, samples):
+    report = write_dataset(tmp_path / "ds", samples + samples[:3], [3001], recipe={"x": 1})
+    train, val = read_samples(tmp_path / "ds", "train"), read_samples(tmp_path / "ds", "validation")
+    assert {s.seed for s in train} == {3000} and {s.seed for s in val} == {3001}
+    assert report.duplicates_dropped == 3
+    assert report.splits["train"].samples == len(train) == 4
+    assert sum(report.splits["validation"].actions.values()) == len(val)
+    assert json.loads((tmp_path / "ds" / "dataset.json").read_text())["recipe"] == {"x": 1}
+    line = json.loads((tmp_path / "ds" / "train.jsonl").read_text().splitlines()[0])
+    assert [m["role"] for m in line["messages"]] == ["system", "user", "assistant"]
+    assert train[0] == samples[0]
+
+
+def test_memories_become_samples_with_the_stored_decision():
+    seeds = load_seed_experiences()
+    out = list(memory_samples(_agent(), seeds, explainer=TeacherDriver(reasoning="brief")))
+    assert len(out) == len(seeds)
+    for exp, s in zip(seeds, out, strict=True):
+        assert s.action is exp.action and s.source == "memory-seed"
+        assert s.answer.endswith(f"Final decision: {exp.action.value}")
+
+
+def test_bad_input_is_refused(tmp_path, samples):
+    with (
+        HighwayEnvironment("lane-4-density-2") as env,
+        pytest.raises(ConfigError, match="evaluation seeds"),
+    ):
+        next(
+            expert_samples(
+                _agent(), TeacherDriver(), TeacherDriver(), env, [PROTOCOL_SEEDS[0]], source="t"
+            )
+        )
+    with pytest.raises(ConfigError, match="train split"):
+        write_dataset(tmp_path / "only-val", samples, [3000, 3001])
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "train.jsonl").write_text('{"messages": []}\n')
+    with pytest.raises(ConfigError, match="line 1"):
+        read_samples(tmp_path / "bad", "train")
+    with pytest.raises(ConfigError, match="no validation split"):
+        read_samples(tmp_path / "bad", "validation")

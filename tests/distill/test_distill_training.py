@@ -1,0 +1,158 @@
+"""Training on a tiny model: steps, kill -9 and resume, export to GGUF, a decision in llama.cpp."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from dilu.agent import DriverAgent
+from dilu.distill import TrainingConfig, expert_samples, train, write_dataset
+from dilu.envs.highway import HighwayEnvironment
+from dilu.prompt import prompt_options
+from dilu.reflect.teacher import TeacherDriver
+from dilu.testing import ScriptedLLM
+from dilu.types import DecodeStatus
+
+pytestmark = pytest.mark.slow
+
+SRC = str(Path(__file__).resolve().parents[2] / "src")
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    agent = DriverAgent(
+        ScriptedLLM([]), None, few_shot=0, **prompt_options("brief", risk_facts=True)
+    )
+    with HighwayEnvironment("lane-4-density-2") as env:
+        samples = list(
+            expert_samples(
+                agent,
+                TeacherDriver(),
+                TeacherDriver(reasoning="brief"),
+                env,
+                [3100, 3101],
+                source="teacher",
+                max_steps=5,
+            )
+        )
+    folder = tmp_path_factory.mktemp("ds")
+    write_dataset(folder, samples, [3101])
+    return folder
+
+
+def _config(base, **kw):
+    return TrainingConfig(
+        base_model=str(base),
+        lora_rank=4,
+        batch_size=2,
+        micro_batch=2,
+        epochs=1.2,
+        warmup_steps=1,
+        threads=1,
+        checkpoint_every=1,
+        validation_samples=3,
+        **kw,
+    )
+
+
+def _weights(run):
+    from safetensors.torch import load_file
+
+    return load_file(str(run / "adapter" / "adapter_model.safetensors"))
+
+
+def test_two_steps_train_and_write_an_adapter(tmp_path, dataset, tiny_base):
+    report = train(dataset, tmp_path / "run", _config(tiny_base))
+    assert report.steps == 3 and report.samples == 5 and report.trainable_parameters > 0
+    assert report.first_loss > 0 and report.validation_loss is not None
+    assert (tmp_path / "run" / "adapter" / "adapter_config.json").is_file()
+    assert (tmp_path / "run" / "adapter" / "base" / "config.json").is_file()
+    lines = (tmp_path / "run" / "training.jsonl").read_text().splitlines()
+    assert len(lines) == 3
+    again = train(dataset, tmp_path / "run", _config(tiny_base))  # finished: nothing to do
+    assert again.steps == 3 and again.resumed_from == 3
+
+
+CHILD = r"""
+import sys, time
+from pathlib import Path
+from dilu.distill import TrainingConfig, train
+dataset, run, base = map(Path, sys.argv[1:4])
+config = TrainingConfig(base_model=str(base), lora_rank=4, batch_size=2, micro_batch=2,
+    epochs=1.2, warmup_steps=1, threads=1, checkpoint_every=1, validation_samples=3)
+def on_step(entry, total):
+    print("STEP", entry.step, flush=True)
+    if entry.step == 2:
+        time.sleep(120)   # killed here: step 2 logged, its checkpoint not yet written
+train(dataset, run, config, on_step=on_step)
+"""
+
+
+def test_a_run_killed_mid_training_resumes_to_the_same_weights(tmp_path, dataset, tiny_base):
+    whole = tmp_path / "whole"
+    train(dataset, whole, _config(tiny_base))
+    run = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": SRC, "OMP_NUM_THREADS": "1"}
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CHILD, str(dataset), str(run), str(tiny_base)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
+    )
+    try:
+        deadline = time.monotonic() + 300
+        while time.monotonic() < deadline:
+            line = proc.stdout.readline()
+            if line.startswith("STEP 2"):
+                break
+            assert line or proc.poll() is None, proc.stderr.read()[-2000:]
+        os.kill(proc.pid, signal.SIGKILL)
+    finally:
+        proc.wait(timeout=60)
+        proc.stdout.close()
+        proc.stderr.close()
+    assert not (run / "adapter").exists()
+    report = train(dataset, run, _config(tiny_base))
+    assert report.resumed_from == 1 and report.steps == 3
+    assert len((run / "training.jsonl").read_text().splitlines()) == 3
+    a, b = _weights(whole), _weights(run)
+    assert a.keys() == b.keys()
+    for name in a:
+        assert (a[name] - b[name]).abs().max().item() < 1e-6, name
+
+
+def test_another_recipe_in_the_same_folder_is_refused(tmp_path, dataset, tiny_base):
+    from dilu.errors import ConfigError
+
+    train(dataset, tmp_path / "run", _config(tiny_base), stop_after=1)
+    with pytest.raises(ConfigError, match="another recipe_digest"):
+        train(dataset, tmp_path / "run", _config(tiny_base, learning_rate=1e-3))
+
+
+def test_exported_adapter_loads_in_llama_cpp_and_drives(tmp_path, dataset, tiny_base):
+    from dilu.distill.export import check_agreement, export_adapter
+    from dilu.llm.llama_cpp import LlamaCppClient
+
+    run = tmp_path / "run"
+    train(dataset, run, _config(tiny_base))
+    out = tmp_path / "tiny-driver.gguf"
+    record = export_adapter(run, out)
+    assert out.is_file() and record.bytes == out.stat().st_size and len(record.sha256) == 64
+    assert (tmp_path / "tiny-driver.json").is_file() and record.recipe["config"]["lora_rank"] == 4
+    llm = LlamaCppClient(tiny_base, lora=out, n_threads=1, max_tokens=8)
+    assert llm.model_name == "tiny+tiny-driver"
+    agent = DriverAgent(llm, None, few_shot=0, **prompt_options("brief", risk_facts=True))
+    with HighwayEnvironment("lane-4-density-2") as env:
+        scene = env.reset(3102)
+        decision = agent.decide(scene)
+    # Random weights rarely write the decision line; the constrained re-ask still gives one.
+    assert decision.action in scene.available_actions
+    assert decision.status in (DecodeStatus.PARSED, DecodeStatus.REASKED)
+    agreement = check_agreement(run, out, limit=2, max_tokens=6)
+    assert agreement.prompts == 2 and 0 <= agreement.same_text <= 2
+    llm.close()
