@@ -90,9 +90,9 @@ def test_one_transient_failure_is_retried(tmp_path, behaviour):
     assert all(d["error"] is None and d["action"] == 1 for d in decisions)
 
 
-@pytest.mark.parametrize(
-    "behaviour", [*TRANSIENT, Behaviour.unauthorized(401)], ids=[*TRANSIENT_IDS, "401"]
-)
+# Two failing decisions stay under the default --max-llm-failures of 3; a 401 stops at once
+# (tests/test_agent_llm_failures.py).
+@pytest.mark.parametrize("behaviour", TRANSIENT, ids=TRANSIENT_IDS)
 def test_persistent_failures_fall_back_and_are_recorded(tmp_path, behaviour):
     with FakeOpenAIServer(reply="Final decision: 1") as server:
         server.enqueue(*[behaviour] * 20)

@@ -13,7 +13,7 @@ from dilu.config import DEFAULT_INTENTION
 from dilu.decode import ActionDecoder, FinalLineDecoder
 from dilu.describe.base import Descriptor
 from dilu.episode import StepCallback, run_episode
-from dilu.errors import ConfigError, LLMError
+from dilu.errors import ConfigError, LLMAuthError, LLMError, LLMUnavailableError
 from dilu.fast_path import FastPath
 from dilu.llm.base import LLMClient
 from dilu.memory.base import MemoryStore
@@ -78,7 +78,16 @@ class DriverAgent(Policy):
             the examples and the question read alike (for example when the
             descriptor is compact and the memory was written in full sentences).
             The stored reasoning and decision are shown unchanged. Off by default.
+        max_llm_failures: stop, raising `LLMUnavailableError`, once this many decisions
+            in a row (across episodes) have failed with the same kind of `LLMError`; an
+            `LLMAuthError` stops at once. A decision whose LLM call fails takes the
+            decoder's fallback action, so a run against a dead server or with a wrong
+            key would otherwise drive every episode on it and measure nothing.
+            ``None`` never stops. Default 3.
         name: recorded with results; defaults to ``dilu-<model>-<k>shot``.
+
+    Raises:
+        ConfigError: an argument is out of range, or ``llm`` is not an `LLMClient`.
     """
 
     def __init__(
@@ -98,6 +107,7 @@ class DriverAgent(Policy):
         safety: SafetyGuard | bool | None = None,
         sticky_margin: float | None = None,
         redescribe_examples: bool = False,
+        max_llm_failures: int | None = 3,
         name: str | None = None,
     ) -> None:
         if few_shot < 0:
@@ -111,6 +121,11 @@ class DriverAgent(Policy):
             raise ConfigError(
                 f"sticky_margin must be a similarity margin between 0 and 2, got "
                 f"{sticky_margin}; 0.05 keeps an earlier example that is nearly as similar"
+            )
+        if max_llm_failures is not None and max_llm_failures < 1:
+            raise ConfigError(
+                f"max_llm_failures must be at least 1, got {max_llm_failures}; "
+                "None never stops on LLM failures"
             )
         if descriptor is None:
             from dilu.describe.highway import HighwayDescriptor
@@ -131,7 +146,10 @@ class DriverAgent(Policy):
         self.safety = SafetyGuard() if safety is True else (safety or None)
         self.sticky_margin = sticky_margin
         self.redescribe_examples = redescribe_examples
+        self.max_llm_failures = max_llm_failures
         self._shown: frozenset[str] = frozenset()
+        self._failure_kind: type[LLMError] | None = None
+        self._failures = 0
         self.name = name or f"dilu-{llm.model_name}-{few_shot if memory else 0}shot"
 
     @property
@@ -167,8 +185,13 @@ class DriverAgent(Policy):
     def decide(self, scene: Scene) -> Decision:
         """Describe ``scene``, recall, ask the LLM and decode its answer.
 
-        LLM failures (timeouts, refused requests, bad answers) never raise here: the
-        decoder's fallback action is used and the error is recorded in the decision.
+        A failed LLM call (timeout, refused request) or a bad answer takes the
+        decoder's fallback action, and the error is recorded in the decision.
+
+        Raises:
+            LLMUnavailableError: this decision's LLM call failed like the ones of the
+                ``max_llm_failures - 1`` decisions before it (or was refused as
+                unauthorised): the run should stop.
         """
         started = time.perf_counter()
         timings: dict[str, float] = {}
@@ -214,8 +237,10 @@ class DriverAgent(Policy):
             first = self.llm.complete(messages, self.generation)
             completions.append(first)
             raw = first.text
+            self._failure_kind, self._failures = None, 0
         except LLMError as exc:
             error = f"{type(exc).__name__}: {exc}"
+            self._count_failure(exc)
             logger.warning("LLM call failed, falling back: %s", error)
         timings["llm"] = time.perf_counter() - t
 
@@ -261,6 +286,31 @@ class DriverAgent(Policy):
     def reset(self) -> None:
         """Start an episode: no examples shown yet (see ``sticky_margin``)."""
         self._shown = frozenset()
+
+    def _count_failure(self, exc: LLMError) -> None:
+        """Count a failed reasoning call; raise once the LLM looks unusable."""
+        kind = type(exc)
+        said = " ".join(str(exc).split())
+        self._failures = self._failures + 1 if kind is self._failure_kind else 1
+        self._failure_kind = kind
+        if self.max_llm_failures is None:
+            return
+        if isinstance(exc, LLMAuthError):
+            raise LLMUnavailableError(
+                f"the LLM refused the credentials ({kind.__name__}: {said}); the run stops, "
+                "since every request would be refused",
+                kind=kind.__name__,
+                failures=self._failures,
+            ) from exc
+        if self._failures >= self.max_llm_failures:
+            raise LLMUnavailableError(
+                f"the LLM failed {self._failures} decisions in a row with {kind.__name__} "
+                f"(last: {said}); the run stops rather than drive on the fallback action. "
+                "Check the model or server, or allow more failures in a row "
+                "(max_llm_failures, --max-llm-failures)",
+                kind=kind.__name__,
+                failures=self._failures,
+            ) from exc
 
     def _shots(self, recalled: Sequence[Recall]) -> list[Recall]:
         """The recalled experiences the prompt shows, most similar first."""

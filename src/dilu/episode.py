@@ -9,6 +9,7 @@ from collections.abc import Callable
 import numpy as np
 
 from dilu.envs.base import Environment
+from dilu.errors import LLMUnavailableError
 from dilu.policy import Policy
 from dilu.types import EpisodeOutcome, EpisodeResult, StepRecord
 
@@ -33,7 +34,9 @@ def run_episode(
     The episode ends at a collision, at the environment's end, or after
     ``max_steps`` decisions. An exception from the policy or the environment ends
     the episode with outcome ``ERROR`` and the message in ``error``; it is never
-    counted as a success.
+    counted as a success. `LLMUnavailableError` is the exception: the LLM keeps
+    failing, every later episode would fail the same way, so it propagates and the
+    caller's run stops.
 
     Args:
         policy: the driver.
@@ -45,6 +48,9 @@ def run_episode(
 
     Returns:
         The episode record; ``success_steps`` counts decisions completed without collision.
+
+    Raises:
+        LLMUnavailableError: the policy's LLM failed too many decisions in a row.
     """
     started = time.perf_counter()
     result = EpisodeResult(seed=seed, setting=env.setting_name, outcome=EpisodeOutcome.STOPPED)
@@ -85,6 +91,8 @@ def run_episode(
         else:
             if limit is not None and env.max_decisions is not None and limit >= env.max_decisions:
                 result.outcome = EpisodeOutcome.COMPLETED
+    except LLMUnavailableError:
+        raise
     except Exception as exc:  # noqa: BLE001 - any failure is recorded, never a success
         logger.exception("episode seed=%s failed", seed)
         result.outcome = EpisodeOutcome.ERROR

@@ -14,6 +14,7 @@ Hierarchy::
     │   ├── LLMAuthError         401/403: the key is missing or wrong
     │   ├── LLMContextLengthError  the prompt does not fit the model's context
     │   ├── LLMResponseError     the server answered with something unusable
+    │   ├── LLMUnavailableError  the LLM failed several decisions in a row: the run stops
     │   └── ModelFileError       a local model file is missing or corrupt
     └── MemoryStoreError         a memory store failed
         ├── MemoryCorruptError   a stored file fails its checks
@@ -35,6 +36,7 @@ __all__ = [
     "LLMRateLimitError",
     "LLMResponseError",
     "LLMTimeoutError",
+    "LLMUnavailableError",
     "MemoryCorruptError",
     "MemoryMismatchError",
     "MemoryStoreError",
@@ -106,6 +108,26 @@ class LLMContextLengthError(LLMError):
 
 class LLMResponseError(LLMError):
     """The LLM server answered with a body that is not a usable completion."""
+
+
+class LLMUnavailableError(LLMError):
+    """The LLM failed several decisions in a row the same way, so the run stops.
+
+    `DriverAgent` raises it once ``max_llm_failures`` consecutive decisions have
+    failed with the same kind of `LLMError` (after the first `LLMAuthError`, since
+    a refused key stays refused). Every later decision would take the fallback
+    action too, so the episode would measure nothing; `run_episode` lets this error
+    through instead of recording an episode.
+
+    Attributes:
+        kind: the class name of the repeated failure, e.g. ``"LLMConnectionError"``.
+        failures: how many decisions in a row failed that way.
+    """
+
+    def __init__(self, message: str, *, kind: str = "LLMError", failures: int = 0) -> None:
+        self.kind = kind
+        self.failures = failures
+        super().__init__(message)
 
 
 class ModelFileError(LLMError):

@@ -25,6 +25,7 @@ __all__ = [
     "build_memory",
     "build_setting",
     "llm_description",
+    "llm_failure_limit",
     "styled_teacher",
     "write_json",
 ]
@@ -63,7 +64,11 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         help="embedded: the in-process llama.cpp model (default, offline); "
         "openai: any OpenAI-compatible server (OpenAI, vLLM, Ollama, llama.cpp server)",
     )
-    g.add_argument("--base-url", default="http://127.0.0.1:8000/v1", help="server URL (openai)")
+    g.add_argument(
+        "--base-url",
+        default="http://127.0.0.1:8000/v1",
+        help="server URL (openai; default: http://127.0.0.1:8000/v1, a server on this machine)",
+    )
     g.add_argument("--model", default=None, help="model name on the server (openai)")
     g.add_argument(
         "--api-key-env",
@@ -90,6 +95,28 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         help="how a re-ask constrains the answer to the action ids (openai): a llama.cpp "
         "grammar, vLLM's guided_choice, or only the prompt's instruction",
     )
+    g.add_argument(
+        "--max-llm-failures",
+        type=int,
+        default=3,
+        metavar="N",
+        help="stop the run once N decisions in a row fail with the same kind of LLM error "
+        "(a refused API key stops at once); 0 never stops and drives on the fallback "
+        "action (default: 3)",
+    )
+
+
+def llm_failure_limit(args: argparse.Namespace) -> int | None:
+    """``--max-llm-failures`` as `DriverAgent` takes it: ``None`` for 0 (never stop).
+
+    Raises:
+        ConfigError: the value is negative.
+    """
+    if args.max_llm_failures < 0:
+        raise ConfigError(
+            f"--max-llm-failures must be 0 (never stop) or more, got {args.max_llm_failures}"
+        )
+    return args.max_llm_failures or None
 
 
 def build_llm(args: argparse.Namespace) -> LLMClient:
@@ -106,13 +133,13 @@ def build_llm(args: argparse.Namespace) -> LLMClient:
             "max_retries": args.max_retries,
             "choice_mode": args.choice_mode,
         }
-        if args.max_tokens:
+        if args.max_tokens is not None:
             kwargs["max_tokens"] = args.max_tokens
         return OpenAICompatibleClient(args.base_url, args.model, **kwargs)
     from dilu.llm.llama_cpp import LlamaCppClient
 
     kwargs = {"temperature": args.temperature}
-    if args.max_tokens:
+    if args.max_tokens is not None:
         kwargs["max_tokens"] = args.max_tokens
     return LlamaCppClient(args.model_path, **kwargs)
 

@@ -24,10 +24,11 @@ from dilu.cli.common import (
     build_memory,
     build_setting,
     llm_description,
+    llm_failure_limit,
     write_json,
 )
 from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS
-from dilu.errors import ConfigError
+from dilu.errors import ConfigError, LLMUnavailableError
 from dilu.types import DecisionPath, EpisodeResult, StepRecord
 from dilu.versions import package_versions
 
@@ -93,13 +94,13 @@ def run(args: argparse.Namespace) -> int:
     from dilu.envs.highway import HighwayEnvironment
     from dilu.prompt import prompt_options
 
-    if args.max_steps is not None and args.max_steps < 1:
-        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    # Everything that can be refused is refused before the output folder exists.
+    _check_arguments(args)
     setting = build_setting(args)
+    failure_limit = llm_failure_limit(args)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path("runs") / f"drive-{stamp}"
-    out.mkdir(parents=True, exist_ok=True)
-
+    _check_out(out)
     fast_path = build_fast_path(args)
     memory = build_memory(args)
     if fast_path is not None and memory is None:
@@ -109,19 +110,25 @@ def run(args: argparse.Namespace) -> int:
         )
     guard = build_guard(args)
     llm = build_llm(args)
-    agent = DriverAgent(
-        llm,
-        memory,
-        few_shot=args.few_shot,
-        fast_path=fast_path,
-        safety=guard,
-        sticky_margin=args.sticky_margin,
-        **prompt_options(
-            args.description,
-            risk_facts=args.risk_facts,
-            intention=args.intention,
-        ),
-    )
+    try:
+        agent = DriverAgent(
+            llm,
+            memory,
+            few_shot=args.few_shot,
+            fast_path=fast_path,
+            safety=guard,
+            sticky_margin=args.sticky_margin,
+            max_llm_failures=failure_limit,
+            **prompt_options(
+                args.description,
+                risk_facts=args.risk_facts,
+                intention=args.intention,
+            ),
+        )
+    except BaseException:
+        llm.close()
+        raise
+    out.mkdir(parents=True, exist_ok=True)
     config: dict[str, Any] = {
         "command": "drive",
         "started_at": stamp,
@@ -138,6 +145,7 @@ def run(args: argparse.Namespace) -> int:
         "fast_path": fast_path.model_dump() if fast_path is not None else None,
         "safety": args.safety,
         "sticky_margin": args.sticky_margin,
+        "max_llm_failures": failure_limit,
         "llm": llm_description(args),
         "python": platform.python_version(),
         "versions": package_versions(),
@@ -145,6 +153,7 @@ def run(args: argparse.Namespace) -> int:
     write_json(out / "config.json", config)
 
     summaries: list[dict[str, Any]] = []
+    stopped: LLMUnavailableError | None = None
     env = HighwayEnvironment(setting, render=args.video)
     limit = args.max_steps or setting.decisions
     try:
@@ -171,9 +180,13 @@ def run(args: argparse.Namespace) -> int:
                             flush=True,
                         )
 
-                result = agent.run_episode(
-                    env, seed, max_steps=args.max_steps, on_step=on_step, frames=frames
-                )
+                try:
+                    result = agent.run_episode(
+                        env, seed, max_steps=args.max_steps, on_step=on_step, frames=frames
+                    )
+                except LLMUnavailableError as exc:
+                    stopped = exc
+                    break
                 summary = _summary(result)
                 summaries.append(summary)
                 print(
@@ -191,9 +204,63 @@ def run(args: argparse.Namespace) -> int:
     finally:
         env.close()
         llm.close()
-    write_json(out / "summary.json", {"episodes": summaries, **_aggregate(summaries)})
+    totals: dict[str, Any] = {"episodes": summaries, **_aggregate(summaries)}
+    if stopped is not None:
+        totals["stopped"] = str(stopped)
+    write_json(out / "summary.json", totals)
+    if stopped is not None:
+        print(f"the run stopped; what it recorded is in {out}")
+        raise stopped
     print(f"results written to {out}")
     return 1 if any(s["outcome"] == "error" for s in summaries) else 0
+
+
+def _check_arguments(args: argparse.Namespace) -> None:
+    """Refuse out-of-range numbers with the flag's name, before anything is built."""
+    bad_seeds = [s for s in args.seeds if s < 0]
+    if bad_seeds:
+        raise ConfigError(
+            f"--seeds must be non-negative integers, got {' '.join(map(str, bad_seeds))}"
+        )
+    repeated = sorted({s for s in args.seeds if args.seeds.count(s) > 1})
+    if repeated:
+        raise ConfigError(
+            f"--seeds repeat {' '.join(map(str, repeated))}; every seed is one episode, "
+            "list each once"
+        )
+    if args.max_steps is not None and args.max_steps < 1:
+        raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
+    if args.few_shot < 0:
+        raise ConfigError(f"--few-shot must be 0 or more, got {args.few_shot}")
+    if args.sticky_margin is not None and not 0.0 <= args.sticky_margin <= 2.0:
+        raise ConfigError(
+            f"--sticky-margin must be a similarity margin between 0 and 2, got "
+            f"{args.sticky_margin}; 0.05 keeps an earlier example that is nearly as similar"
+        )
+    if args.video:
+        _check_video_extra()
+
+
+def _check_video_extra() -> None:
+    import importlib.util
+
+    from dilu.errors import MissingDependencyError
+
+    for module, package in (("imageio", "imageio"), ("imageio_ffmpeg", "imageio-ffmpeg")):
+        if importlib.util.find_spec(module) is None:
+            raise MissingDependencyError(package, "video", "--video")
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an output path that is a file or already holds a drive's records."""
+    if out.exists() and not out.is_dir():
+        raise ConfigError(f"--out {out} is a file; pass a folder for the run's records")
+    taken = [n for n in ("config.json", "decisions.jsonl", "summary.json") if (out / n).exists()]
+    if taken:
+        raise ConfigError(
+            f"--out {out} already holds a run ({', '.join(taken)}); pass a new folder "
+            "so the two runs' decisions do not mix"
+        )
 
 
 def _summary(result: EpisodeResult) -> dict[str, Any]:

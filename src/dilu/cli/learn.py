@@ -16,6 +16,7 @@ from dilu.cli.common import (
     build_llm,
     build_setting,
     llm_description,
+    llm_failure_limit,
     styled_teacher,
     write_json,
 )
@@ -245,6 +246,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--staged-out is only used with --mode staged")
     seeds = seeds_of(args)
     setting = build_setting(args)
+    failure_limit = llm_failure_limit(args)
     out = Path(args.out)
     stores = {
         "memory": str(Path(args.memory).resolve()),
@@ -268,6 +270,7 @@ def run(args: argparse.Namespace) -> int:
         reflector=build_reflector(args, llm),
         few_shot=args.few_shot,
         safety=build_guard(args),
+        max_llm_failures=failure_limit,
         **prompt_options(args.description),
     )
     config: dict[str, Any] = {
@@ -287,6 +290,7 @@ def run(args: argparse.Namespace) -> int:
         "success": sampler.model_dump() if sampler is not None else None,
         "agent": agent.name,
         "llm": {**llm_description(args), "threads": args.llm_threads},
+        "max_llm_failures": failure_limit,
     }
     out.mkdir(parents=True, exist_ok=True)
     if (out / "config.json").exists():
