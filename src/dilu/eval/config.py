@@ -246,6 +246,11 @@ class AgentSpec(_Spec):
         sticky_margin: keep the previous prompt's examples while they score within this
             margin of the ``shots``-th best (`DriverAgent` ``sticky_margin``); fewer
             prompt tokens to process per decision. ``None`` (default): the nearest.
+        max_llm_failures: stop the evaluation once this many decisions in a row fail
+            with the same kind of LLM error (`DriverAgent` ``max_llm_failures``; a
+            refused key stops at once); 0 never stops. The episode that stops is not
+            recorded, so a rerun after fixing the model or server runs it. Not part of
+            the agent's fingerprint: it changes no recorded episode.
         model_path: the RL agent's saved model (``.zip``).
     """
 
@@ -262,6 +267,7 @@ class AgentSpec(_Spec):
     fast_path: bool | FastPath = False
     safety: bool | Literal["strict"] = False
     sticky_margin: float | None = Field(None, ge=0.0, le=2.0)
+    max_llm_failures: int = Field(3, ge=0)
     model_path: str | None = None
 
     @model_validator(mode="after")
@@ -286,6 +292,8 @@ class AgentSpec(_Spec):
             if getattr(self, f) is not None
         ]
         extra += [f for f in ("fast_path", "safety") if getattr(self, f) is not False]
+        if self.max_llm_failures != 3:
+            extra.append("max_llm_failures")
         if extra:
             raise ValueError(
                 f"agent {self.name!r} of kind {self.kind!r} takes no {', '.join(extra)}; "
@@ -332,7 +340,7 @@ class AgentSpec(_Spec):
     def _identity(self) -> dict[str, Any]:
         # Options left off are left out, so specs written before they existed keep
         # their fingerprints (and a rerun into an old output directory still resumes).
-        data = self.model_dump(mode="json")
+        data = self.model_dump(mode="json", exclude={"max_llm_failures"})
         for option in ("fast_path", "safety"):
             if data[option] is False:
                 del data[option]
@@ -404,6 +412,7 @@ class AgentSpec(_Spec):
             fast_path=self.fast_path,
             safety=SafetyGuard(strict=True) if self.safety == "strict" else self.safety,
             sticky_margin=self.sticky_margin,
+            max_llm_failures=self.max_llm_failures or None,
             name=self.name,
             **prompt_options(
                 self.description, risk_facts=self.risk_facts, intention=self.intention
@@ -425,18 +434,24 @@ class RunnerSpec(_Spec):
         start_method: how the process runner starts processes: ``spawn`` (clean,
             seconds each), ``fork`` (milliseconds; only when nothing else runs
             threads in this process) or ``forkserver``.
+        address: the Ray cluster to run on (ray only), e.g. ``"127.0.0.1:6379"``;
+            ``None`` uses ``RAY_ADDRESS`` if set, else starts a local cluster.
     """
 
     kind: RunnerKind = "process"
     workers: int = Field(2, ge=1)
     threads: int = Field(1, ge=1)
     start_method: Literal["spawn", "fork", "forkserver"] = "spawn"
+    address: str | None = None
 
     def runner(self) -> Runner:
         """The runner this spec describes."""
         from dilu.eval.runner import make_runner
 
-        return make_runner(self.kind, self.workers, self.threads, self.start_method)
+        address = self.address if self.kind == "ray" else None
+        return make_runner(
+            self.kind, self.workers, self.threads, self.start_method, address=address
+        )
 
 
 class VideoSpec(_Spec):
@@ -640,10 +655,21 @@ def load_config(path: str | os.PathLike[str]) -> ExperimentConfig:
     """Read an experiment config from a ``.toml`` or ``.json`` file.
 
     Raises:
-        ConfigError: the file is missing, unreadable or does not describe a valid
-            experiment; the message points at the offending field.
+        ConfigError: the file is missing, is a folder, is unreadable or does not
+            describe a valid experiment; the message points at the offending field.
     """
     p = Path(path)
+    if p.is_dir():
+        saved = [p / n for n in ("config.toml", "config.json") if (p / n).is_file()]
+        if saved:
+            raise ConfigError(
+                f"{p} is a folder, not a config file; it holds the config of the results "
+                f"there, so to resume or report them run: dilu eval {saved[0]} --out {p}"
+            )
+        raise ConfigError(
+            f"{p} is a folder, not a config file; pass a .toml or .json experiment config "
+            "(see configs/ for examples)"
+        )
     if not p.is_file():
         raise ConfigError(f"experiment config {p} does not exist; see configs/ for examples")
     data = _read_mapping(p)

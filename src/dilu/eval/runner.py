@@ -11,7 +11,12 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 import multiprocessing
+import os
 import queue
+import signal
+import sys
+import threading
+import time
 from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
@@ -197,16 +202,28 @@ class _PoolRunner(Runner):
     def _executor(self) -> cf.Executor:
         raise NotImplementedError
 
+    def _abandon(self, executor: cf.Executor) -> None:
+        """Stop the running episodes of a run that ends early, where that is possible."""
+
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
-        """Run the tasks ``workers`` at a time; a failing task cancels those not started."""
+        """Run the tasks ``workers`` at a time.
+
+        A failing task, an interrupt (Ctrl-C, or SIGTERM under ``dilu``) or a caller
+        that stops iterating ends the run: tasks not started are cancelled and, on the
+        process runner, running ones are stopped, since their records would be lost.
+        """
         if not tasks:
             return
         executor = self._executor()
+        finished = False
         try:
             futures = [executor.submit(run_task, t) for t in tasks]
             for future in cf.as_completed(futures):
                 yield future.result()
+            finished = True
         finally:
+            if not finished:
+                self._abandon(executor)
             executor.shutdown(wait=True, cancel_futures=True)
 
 
@@ -239,6 +256,11 @@ class ProcessRunner(_PoolRunner):
     is only safe when this process runs no other threads, such as a notebook kernel's
     or an in-process server's.
 
+    Workers leave nothing behind: they ignore Ctrl-C (this process stops them when
+    its run ends early), and each one exits within about a second of this process
+    dying, even by SIGKILL (a parent-death signal on Linux, a watch thread
+    everywhere), so no worker or resource tracker lives on under PID 1.
+
     Args:
         workers: processes.
         threads: concurrent episodes per process.
@@ -266,8 +288,24 @@ class ProcessRunner(_PoolRunner):
         )
 
     def _executor(self) -> cf.Executor:
+        return self._pool()
+
+    def _pool(self, results: Any = None) -> cf.ProcessPoolExecutor:
         context = multiprocessing.get_context(self.start_method)
-        return cf.ProcessPoolExecutor(max_workers=self.workers, mp_context=context)
+        # A forkserver's children are the server's, not ours: nothing to compare at start.
+        owner = None if self.start_method == "forkserver" else os.getpid()
+        # The parent-death signal fires when the *thread* that started a worker ends;
+        # only the main thread lasts as long as the process.
+        deathsig = threading.current_thread() is threading.main_thread()
+        return cf.ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=context,
+            initializer=_init_worker,
+            initargs=(owner, deathsig, results),
+        )
+
+    def _abandon(self, executor: cf.Executor) -> None:
+        _stop_workers(executor)
 
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
         """Run the tasks; yield each record as its episode ends."""
@@ -278,12 +316,8 @@ class ProcessRunner(_PoolRunner):
             return
         context = multiprocessing.get_context(self.start_method)
         results: Any = context.Queue()
-        executor = cf.ProcessPoolExecutor(
-            max_workers=self.workers,
-            mp_context=context,
-            initializer=_set_results_queue,
-            initargs=(results,),
-        )
+        executor = self._pool(results)
+        finished = False
         try:
             batches = [list(tasks[i :: self.workers]) for i in range(self.workers)]
             futures = [executor.submit(_run_batch, b, self.threads) for b in batches if b]
@@ -298,17 +332,72 @@ class ProcessRunner(_PoolRunner):
                     continue
                 received += 1
                 yield record
+            finished = True
         finally:
+            if not finished:
+                _stop_workers(executor)
             executor.shutdown(wait=True, cancel_futures=True)
             results.close()
 
 
+def _stop_workers(executor: cf.Executor) -> None:
+    """Terminate a process pool's workers at once, mid-task or not."""
+    terminate = getattr(executor, "terminate_workers", None)  # Python 3.14+
+    if terminate is not None:
+        terminate()
+        return
+    # Older Pythons have no public way; the pool keeps its processes in _processes.
+    processes: dict[int, Any] = getattr(executor, "_processes", None) or {}
+    for process in list(processes.values()):
+        if process.is_alive():
+            process.terminate()
+
+
 _results_queue: Any = None
 
+_PARENT_POLL_S = 0.5
+_PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
 
-def _set_results_queue(results: Any) -> None:
+
+def _init_worker(owner: int | None, deathsig: bool, results: Any) -> None:
+    """Set up a pool worker: its results queue, Ctrl-C left to the owner, a parent watch.
+
+    Args:
+        owner: the pid of the process that made the pool, when it is this worker's
+            parent; ``None`` when a fork server started the worker.
+        deathsig: also ask Linux for SIGTERM when the parent dies.
+        results: the queue `_run_batch` sends records on, if any.
+    """
     global _results_queue
     _results_queue = results
+    # On Ctrl-C the owner gets the KeyboardInterrupt and stops the workers itself.
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if deathsig and sys.platform.startswith("linux"):
+        _set_parent_death_signal()
+    parent = os.getppid()
+    if owner is not None and parent != owner:
+        os._exit(1)  # the owner died before this worker got here
+    threading.Thread(
+        target=_exit_when_orphaned, args=(parent,), name="dilu-parent-watch", daemon=True
+    ).start()
+
+
+def _set_parent_death_signal() -> None:
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM, 0, 0, 0) != 0:
+            logger.debug("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+    except (OSError, AttributeError):
+        logger.debug("no prctl here; the parent watch thread alone ends orphaned workers")
+
+
+def _exit_when_orphaned(parent: int) -> None:
+    """End this worker once its parent is gone (it is then re-parented to another)."""
+    while os.getppid() == parent:
+        time.sleep(_PARENT_POLL_S)
+    os._exit(1)
 
 
 def _run_batch(tasks: list[EpisodeTask], threads: int) -> int:
@@ -323,20 +412,38 @@ def _run_batch(tasks: list[EpisodeTask], threads: int) -> int:
 class RayRunner(Runner):
     """Runs the episodes as Ray tasks, one CPU each, ``workers`` at a time.
 
-    Connects to a running Ray cluster when ``address`` is given (or one is already
-    initialised); otherwise starts a local one with ``workers`` CPUs and stops it
-    when the run ends.
+    Connects to a running Ray cluster when ``address`` is given, or else the
+    ``RAY_ADDRESS`` environment variable (or one is already initialised); otherwise
+    starts a local one with ``workers`` CPUs and stops it when the run ends.
+
+    A task whose worker process dies, alone or with its whole node, is run again
+    (up to ``max_retries`` times) on a node that is still there; its record is
+    yielded once. A task that raises is not retried: it would fail the same way.
+    When the run ends early, the tasks still pending are cancelled.
 
     Args:
         workers: episodes at once on a local cluster.
-        address: a Ray cluster address, e.g. ``"auto"``.
+        address: a Ray cluster address, e.g. ``"auto"`` or ``"127.0.0.1:6379"``.
+        max_retries: reruns of a task whose worker or node died.
+
+    Raises:
+        ConfigError: ``workers`` is below 1 or ``max_retries`` below 0.
     """
 
     kind = "ray"
 
-    def __init__(self, workers: int = 1, address: str | None = None) -> None:
+    def __init__(self, workers: int = 1, address: str | None = None, max_retries: int = 3) -> None:
         super().__init__(workers)
+        if max_retries < 0:
+            raise ConfigError(f"max_retries must be 0 or more, got {max_retries}")
         self.address = address
+        self.max_retries = max_retries
+
+    def __repr__(self) -> str:
+        return (
+            f"RayRunner(workers={self.workers}, address={self.address!r}, "
+            f"max_retries={self.max_retries})"
+        )
 
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
         """Submit every task and yield records as Ray finishes them."""
@@ -349,19 +456,28 @@ class RayRunner(Runner):
         started = False
         if not ray.is_initialized():
             options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
-            if self.address is not None:
-                ray.init(address=self.address, **options)
+            address = self.address or os.environ.get("RAY_ADDRESS")
+            if address:
+                ray.init(address=address, **options)
             else:
                 ray.init(num_cpus=self.workers, **options)
             started = True
+        pending: list[Any] = []
         try:
-            remote = ray.remote(num_cpus=1, max_retries=0)(run_task)
+            remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(
+                run_task
+            )
             pending = [remote.remote(t) for t in tasks]
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
                     yield ray.get(ref)
         finally:
+            for ref in pending:
+                try:
+                    ray.cancel(ref, force=True)
+                except Exception:  # noqa: BLE001 - cancelling must not hide why the run ended
+                    logger.debug("could not cancel a Ray task", exc_info=True)
             if started:
                 ray.shutdown()
 
@@ -379,11 +495,13 @@ def make_runner(
     workers: int = 1,
     threads: int = 1,
     start_method: str = "spawn",
+    address: str | None = None,
 ) -> Runner:
     """The runner named ``kind`` (``sequential``, ``thread``, ``process`` or ``ray``).
 
     A `Runner` instance passes through unchanged. ``threads`` (episodes at once per
-    process) and ``start_method`` apply to the process runner only.
+    process) and ``start_method`` apply to the process runner only, ``address`` (a
+    Ray cluster to connect to) to the Ray runner only.
 
     Raises:
         ConfigError: the kind is unknown, or ``workers`` or ``threads`` is below 1.
@@ -395,8 +513,12 @@ def make_runner(
     cls = _RUNNERS.get(kind)
     if cls is None:
         raise ConfigError(f"unknown runner {kind!r}: use one of {sorted(_RUNNERS)}")
+    if address is not None and cls is not RayRunner:
+        raise ConfigError(f"address applies to the ray runner only, not to {kind!r}")
     if cls is ProcessRunner:
         return ProcessRunner(workers, threads, start_method)
     if threads != 1:
         raise ConfigError(f"threads applies to the process runner only, not to {kind!r}")
+    if cls is RayRunner:
+        return RayRunner(workers, address)
     return cls(workers)
