@@ -140,3 +140,18 @@ def test_site_builds_strictly(tmp_path: Path) -> None:
     assert "usage: dilu drive" in cli, "the CLI help was not rendered into the reference"
     api = (tmp_path / "api" / "index.html").read_text(encoding="utf-8")
     assert "DriverAgent" in api and "doc-heading" in api, "the API reference is empty"
+
+
+def _paragraphs(path: Path) -> list[str]:
+    return [" ".join(p.split()) for p in path.read_text(encoding="utf-8").split("\n\n")]
+
+
+def test_pages_say_what_the_contract_checks_reject() -> None:
+    """Users writing their own backend learn the checker's rules before they trip on them."""
+    for page in (ROOT / "README.md", DOCS / "interfaces" / "llm.md"):
+        assert any(
+            "check_llm_client" in p and "max_tokens" in p and "fail" in p for p in _paragraphs(page)
+        ), f"{page.name} must say that check_llm_client fails a client ignoring max_tokens"
+    memory = (DOCS / "interfaces" / "memory.md").read_text(encoding="utf-8")
+    assert "`default_embedder()`" in memory
+    assert "`dilu.testing.MemoryContractError`" in memory

@@ -78,3 +78,11 @@ def test_import_is_light():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"
+
+
+def test_the_memory_contract_error_is_exported_from_dilu_testing():
+    import dilu.testing
+    from dilu.testing import MemoryContractError
+    from dilu.testing.memory_checks import MemoryContractError as defined
+
+    assert MemoryContractError is defined and "MemoryContractError" in dilu.testing.__all__

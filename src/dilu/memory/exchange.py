@@ -121,7 +121,7 @@ def _parse_header(line: bytes, where: str) -> ExchangeHeader:
     try:
         header = ExchangeHeader.model_validate(data)
     except ValidationError as exc:
-        raise ConfigError(f"{where}: bad header: {exc}") from exc
+        raise ConfigError(f"{where}: bad header: {_problems(exc)}") from None
     if header.version > EXCHANGE_VERSION:
         raise ConfigError(
             f"{where} is format version {header.version}; this dilu reads up to "
@@ -150,33 +150,95 @@ def iter_experiences(path: str | Path) -> Iterator[Experience]:
 
     Raises:
         ConfigError: the header is missing or unknown, a line is not a valid
-            `Experience` (the message gives its line number), or the file holds
-            fewer or more experiences than its header says (a truncated copy).
+            `Experience` (the message, one line, gives its number and what is wrong
+            with which field), or the file holds fewer or more experiences than its
+            header says (a truncated copy).
         OSError: the file cannot be read.
     """
     target = Path(path).expanduser()
+    count = 0
+    header = None
+    for number, item in _lines(target):
+        if isinstance(item, ExchangeHeader):
+            header = item
+            continue
+        if isinstance(item, str):
+            raise ConfigError(f"{target}:{number}: not a valid experience: {item}")
+        count += 1
+        yield item
+    _check_count(target, header, count)
+
+
+def import_experiences(path: str | Path) -> list[Experience]:
+    """Read every experience of a file, checking every line before any is returned.
+
+    Raises:
+        ConfigError: as `iter_experiences`, except that every invalid line is
+            reported, one line each (the first ten, then how many more).
+        OSError: the file cannot be read.
+    """
+    target = Path(path).expanduser()
+    experiences: list[Experience] = []
+    problems: list[str] = []
+    header = None
+    for number, item in _lines(target):
+        if isinstance(item, ExchangeHeader):
+            header = item
+        elif isinstance(item, str):
+            problems.append(f"  line {number}: {item}")
+        else:
+            experiences.append(item)
+    if problems:
+        shown = problems[:_PROBLEMS_SHOWN]
+        if len(problems) > _PROBLEMS_SHOWN:
+            shown.append(f"  ... and {len(problems) - _PROBLEMS_SHOWN} more")
+        if len(problems) == 1:
+            head = f"{target}: 1 line is not a valid experience:"
+        else:
+            head = f"{target}: {len(problems)} lines are not valid experiences:"
+        raise ConfigError("\n".join([head, *shown]))
+    _check_count(target, header, len(experiences))
+    return experiences
+
+
+_PROBLEMS_SHOWN = 10
+
+
+def _lines(target: Path) -> Iterator[tuple[int, ExchangeHeader | Experience | str]]:
+    """The header, then each line's experience or, for a bad line, what is wrong with it."""
     with open(target, "rb") as f:
         first = f.readline()
         if not first.strip():
             raise ConfigError(f"{target} is empty; expected a '{EXCHANGE_FORMAT}' header line")
-        header = _parse_header(first, str(target))
-        count = 0
+        yield 1, _parse_header(first, str(target))
         for number, line in enumerate(f, start=2):
             if not line.strip():
                 continue
             try:
-                experience = Experience.model_validate_json(line)
+                yield number, Experience.model_validate_json(line)
             except ValidationError as exc:
-                raise ConfigError(f"{target}:{number}: not a valid experience: {exc}") from exc
-            count += 1
-            yield experience
-    if header.count is not None and header.count != count:
+                yield number, _problems(exc)
+
+
+def _problems(exc: ValidationError) -> str:
+    """A validation error in one line: each field with what is wrong with it."""
+    parts = []
+    for error in exc.errors(include_url=False):
+        if error["type"] == "json_invalid":
+            parts.append(f"not JSON: {error['ctx'].get('error', error['msg'])}")
+            continue
+        field = ".".join(str(part) for part in error["loc"]) or "the line"
+        text = f"{field}: {error['msg']}"
+        value = error.get("input")
+        if isinstance(value, (int, float, str, bool)) and len(repr(value)) <= 40:
+            text += f" (got {value!r})"
+        parts.append(text)
+    return "; ".join(parts)
+
+
+def _check_count(target: Path, header: ExchangeHeader | None, count: int) -> None:
+    if header is not None and header.count is not None and header.count != count:
         raise ConfigError(
             f"{target} holds {count} experiences but its header says {header.count}; "
             "the file is truncated or was edited"
         )
-
-
-def import_experiences(path: str | Path) -> list[Experience]:
-    """Read every experience of a file (see `iter_experiences` for the checks)."""
-    return list(iter_experiences(path))

@@ -12,6 +12,7 @@ from dilu.testing.tiny_env import TinyEnvironment
 
 __all__ = [
     "FakeOpenAIServer",
+    "MemoryContractError",
     "ScriptedLLM",
     "TinyEnvironment",
     "check_llm_client",
@@ -20,6 +21,7 @@ __all__ = [
 
 _LAZY = {
     "FakeOpenAIServer": "dilu.testing.openai_server",
+    "MemoryContractError": "dilu.testing.memory_checks",
     "check_llm_client": "dilu.testing.llm_checks",
     "check_memory_store": "dilu.testing.memory_checks",
 }
