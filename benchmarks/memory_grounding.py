@@ -1,7 +1,7 @@
 """Count the stored experiences whose reasoning names vehicles their scenario does not have.
 
 The check is the one `SuccessSampler(grounded=True)` applies before storing a success
-memory (`dilu.reflect.success.absent_vehicles`); this script applies it to a store written
+memory (`dilu.learning.success.absent_vehicles`); this script applies it to a store written
 earlier, per experience kind.
 
     PYTHONPATH=src .venv/bin/python benchmarks/memory_grounding.py results/learning/memory
@@ -14,8 +14,8 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from dilu.learning.success import absent_vehicles
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.reflect.success import absent_vehicles
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -16,18 +16,18 @@ import pytest
 from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS, HighwaySetting
 from dilu.errors import ConfigError
+from dilu.eval.plots import plot_learning
 from dilu.learning import (
     EPISODES_DIR,
     LOG_NAME,
+    Learner,
     LearningEpisode,
+    SuccessSampler,
     experience_id,
-    learn,
-    plot_learning,
     read_learning_log,
 )
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.reflect.llm import LLMReflector
-from dilu.reflect.success import SuccessSampler
 from dilu.testing import ScriptedLLM, TinyEnvironment
 from dilu.types import (
     Action,
@@ -92,9 +92,14 @@ def highway() -> Any:
 
 
 def teacher_agent(memory: FaissMemoryStore, llm: ScriptedLLM | None = None) -> DriverAgent:
+    return DriverAgent(llm or driving_llm(), memory)
+
+
+def teacher_learner(memory: FaissMemoryStore, **kwargs: Any) -> Learner:
+    """A learner whose corrections the rule-based teacher writes."""
     from dilu.reflect.teacher_reflector import TeacherReflector
 
-    return DriverAgent(llm or driving_llm(), memory, reflector=TeacherReflector())
+    return Learner(memory, TeacherReflector(), **kwargs)
 
 
 def stored_ids(store: FaissMemoryStore) -> list[str]:
@@ -225,13 +230,8 @@ def test_memory_grows_with_the_right_kinds(highway: Any, tmp_path: Path) -> None
     memory = FaissMemoryStore(path=tmp_path / "memory")
     agent = teacher_agent(memory)
     seeds = [CLEAN_SEEDS[0], CRASH_SEEDS[0], CLEAN_SEEDS[1], CRASH_SEEDS[1]]
-    report = learn(
-        agent,
-        highway,
-        seeds,
-        out_dir=tmp_path / "out",
-        success=SuccessSampler(every=3),
-        max_steps=MAX_STEPS,
+    report = teacher_learner(memory, sampler=SuccessSampler(every=3)).run(
+        agent, highway, seeds, out_dir=tmp_path / "out", max_steps=MAX_STEPS
     )
     by_seed = {e.seed: e for e in report.episodes}
     assert [e.seed for e in report.episodes] == seeds
@@ -275,7 +275,7 @@ def test_live_memories_are_recalled_in_the_next_episode(highway: Any, tmp_path: 
     memory = FaissMemoryStore(path=tmp_path / "memory")
     llm = driving_llm()
     agent = teacher_agent(memory, llm)
-    first = learn(agent, highway, [CLEAN_SEEDS[0]], max_steps=MAX_STEPS)
+    first = teacher_learner(memory).run(agent, highway, [CLEAN_SEEDS[0]], max_steps=MAX_STEPS)
     new_ids = {a.id for a in first.episodes[0].added}
     assert new_ids
     result = agent.run_episode(highway, CLEAN_SEEDS[1], max_steps=1)
@@ -289,8 +289,10 @@ def test_live_memories_are_recalled_in_the_next_episode(highway: Any, tmp_path: 
 def test_corrupt_reflection_is_recorded_and_not_stored(highway: Any, tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
     llm = driving_llm(reflection="I am not sure what happened {oops")
-    agent = DriverAgent(llm, memory, reflector=LLMReflector(llm))
-    report = learn(agent, highway, [CRASH_SEEDS[0]], out_dir=tmp_path / "out", max_steps=MAX_STEPS)
+    agent = DriverAgent(llm, memory)
+    report = Learner(memory, LLMReflector(llm)).run(
+        agent, highway, [CRASH_SEEDS[0]], out_dir=tmp_path / "out", max_steps=MAX_STEPS
+    )
     (entry,) = read_learning_log(tmp_path / "out")
     assert entry == report.episodes[0]
     assert entry.outcome is EpisodeOutcome.COLLISION
@@ -307,13 +309,8 @@ def test_staged_mode_leaves_the_agents_memory_alone(highway: Any, tmp_path: Path
     memory = FaissMemoryStore(path=tmp_path / "memory")
     staged = FaissMemoryStore(path=tmp_path / "staged")
     agent = teacher_agent(memory)
-    report = learn(
-        agent,
-        highway,
-        [CLEAN_SEEDS[0], CRASH_SEEDS[0]],
-        mode="staged",
-        staged=staged,
-        max_steps=MAX_STEPS,
+    report = teacher_learner(staged, mode="staged").run(
+        agent, highway, [CLEAN_SEEDS[0], CRASH_SEEDS[0]], max_steps=MAX_STEPS
     )
     assert len(memory) == 0
     assert len(staged) == sum(len(e.added) for e in report.episodes) > 0
@@ -331,14 +328,8 @@ def test_approval_callback_declines_memories(highway: Any, tmp_path: Path) -> No
         assert episode.seed == CLEAN_SEEDS[0]
         return exp.provenance.frame == 0
 
-    report = learn(
-        teacher_agent(memory),
-        highway,
-        [CLEAN_SEEDS[0]],
-        success=SuccessSampler(every=3),
-        approve=approve,
-        max_steps=MAX_STEPS,
-    )
+    learner = teacher_learner(memory, sampler=SuccessSampler(every=3), approve=approve)
+    report = learner.run(teacher_agent(memory), highway, [CLEAN_SEEDS[0]], max_steps=MAX_STEPS)
     entry = report.episodes[0]
     assert asked == [(ExperienceKind.SUCCESS, 0), (ExperienceKind.SUCCESS, 3)]
     assert [a.frame for a in entry.added] == [0]
@@ -353,11 +344,12 @@ def test_approval_callback_declines_memories(highway: Any, tmp_path: Path) -> No
 def test_rerun_skips_logged_seeds(tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
     llm = driving_llm()
-    agent = DriverAgent(llm, memory, reflector=LLMReflector(llm))
+    agent = DriverAgent(llm, memory)
+    learner = Learner(memory, LLMReflector(llm))
     env = TinyEnvironment(decisions=10)
-    first = learn(agent, env, [0, 1], out_dir=tmp_path / "out")
+    first = learner.run(agent, env, [0, 1], out_dir=tmp_path / "out")
     requests = len(llm.requests)
-    second = learn(agent, env, [0, 1, 2], out_dir=tmp_path / "out")
+    second = learner.run(agent, env, [0, 1, 2], out_dir=tmp_path / "out")
     assert second.resumed == [0, 1]
     assert second.episodes[:2] == first.episodes
     assert [e.seed for e in read_learning_log(tmp_path / "out")] == [0, 1, 2]
@@ -370,41 +362,37 @@ def test_rerun_skips_logged_seeds(tmp_path: Path) -> None:
 def test_resume_refuses_another_mode(tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
     llm = driving_llm()
-    agent = DriverAgent(llm, memory, reflector=LLMReflector(llm))
-    learn(agent, TinyEnvironment(), [1], out_dir=tmp_path / "out")
+    agent = DriverAgent(llm, memory)
+    Learner(memory, LLMReflector(llm)).run(agent, TinyEnvironment(), [1], out_dir=tmp_path / "out")
+    staged = Learner(FaissMemoryStore(), LLMReflector(llm), mode="staged")
     with pytest.raises(ConfigError, match="live learning run"):
-        learn(
-            agent,
-            TinyEnvironment(),
-            [2],
-            mode="staged",
-            staged=FaissMemoryStore(),
-            out_dir=tmp_path / "out",
-        )
+        staged.run(agent, TinyEnvironment(), [2], out_dir=tmp_path / "out")
 
 
 def test_partial_last_log_line_is_dropped(tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
-    agent = DriverAgent(driving_llm(), memory, reflector=None)
-    learn(agent, TinyEnvironment(), [1], reflect=False, out_dir=tmp_path / "out")
+    agent = DriverAgent(driving_llm(), memory)
+    learner = Learner(memory)
+    learner.run(agent, TinyEnvironment(), [1], out_dir=tmp_path / "out")
     with open(tmp_path / "out" / LOG_NAME, "a", encoding="utf-8") as f:
         f.write('{"seed": 2, "episode_')
     assert [e.seed for e in read_learning_log(tmp_path / "out")] == [1]
-    learn(agent, TinyEnvironment(), [1, 2], reflect=False, out_dir=tmp_path / "out")
+    learner.run(agent, TinyEnvironment(), [1, 2], out_dir=tmp_path / "out")
     assert [e.seed for e in read_learning_log(tmp_path / "out")] == [1, 2]
 
 
 def test_a_second_run_on_the_same_folder_is_refused(tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
     agent = DriverAgent(driving_llm(), memory)
+    learner = Learner(memory)
     seen: list[str] = []
 
     def nested(entry: LearningEpisode) -> None:
         with pytest.raises(ConfigError, match="another learning run"):
-            learn(agent, TinyEnvironment(), [9], reflect=False, out_dir=tmp_path / "out")
+            learner.run(agent, TinyEnvironment(), [9], out_dir=tmp_path / "out")
         seen.append("refused")
 
-    learn(agent, TinyEnvironment(), [1], reflect=False, out_dir=tmp_path / "out", on_episode=nested)
+    learner.run(agent, TinyEnvironment(), [1], out_dir=tmp_path / "out", on_episode=nested)
     assert seen == ["refused"]
 
 
@@ -414,9 +402,8 @@ _WORKER = textwrap.dedent(
     from pathlib import Path
     from dilu.agent import DriverAgent
     from dilu.envs.highway import HighwayEnvironment
-    from dilu.learning import learn
+    from dilu.learning import Learner, SuccessSampler
     from dilu.memory.faiss_store import FaissMemoryStore
-    from dilu.reflect.success import SuccessSampler
     from dilu.reflect.teacher_reflector import TeacherReflector
     from dilu.testing import ScriptedLLM
     import test_learning as t
@@ -436,10 +423,11 @@ _WORKER = textwrap.dedent(
             os._exit(3)
 
     memory.save = save
-    agent = DriverAgent(t.driving_llm(), memory, reflector=TeacherReflector())
+    agent = DriverAgent(t.driving_llm(), memory)
     env = HighwayEnvironment(t.LIGHT)
-    learn(agent, env, [int(s) for s in seeds.split(",")], out_dir=root / "out",
-          success=SuccessSampler(every=3), max_steps=t.MAX_STEPS)
+    learner = Learner(memory, TeacherReflector(), sampler=SuccessSampler(every=3))
+    learner.run(agent, env, [int(s) for s in seeds.split(",")], out_dir=root / "out",
+                max_steps=t.MAX_STEPS)
     print("finished", flush=True)
     """
 )
@@ -535,7 +523,8 @@ class _BrokenRoad(TinyEnvironment):
 
 def test_an_episode_that_errors_is_logged_and_teaches_nothing(tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
-    report = learn(_agent(memory=memory), _BrokenRoad(), [1], out_dir=tmp_path / "out")
+    agent = _agent(memory=memory)
+    report = _learner(agent).run(agent, _BrokenRoad(), [1], out_dir=tmp_path / "out")
     (entry,) = report.episodes
     assert entry.outcome is EpisodeOutcome.ERROR
     assert entry.error is not None and "fell over" in entry.error
@@ -548,40 +537,44 @@ def test_an_episode_that_errors_is_logged_and_teaches_nothing(tmp_path: Path) ->
 
 
 def _agent(**kwargs: Any) -> DriverAgent:
-    llm = driving_llm()
-    kwargs.setdefault("reflector", LLMReflector(llm))
     memory = kwargs.pop("memory", FaissMemoryStore())
-    return DriverAgent(llm, memory, **kwargs)
+    return DriverAgent(driving_llm(), memory, **kwargs)
+
+
+def _learner(agent: DriverAgent, **kwargs: Any) -> Learner:
+    """A live learner on ``agent``'s memory, reflecting with its LLM."""
+    kwargs.setdefault("reflector", LLMReflector(agent.llm))
+    memory = kwargs.pop("memory", agent.memory)
+    return Learner(memory if memory is not None else FaissMemoryStore(), **kwargs)
 
 
 @pytest.mark.parametrize(
-    ("agent_kwargs", "learn_kwargs", "message"),
+    ("agent_kwargs", "learner_kwargs", "seeds", "message"),
     [
-        ({}, {"seeds": [1, 2, 1]}, "more than once"),
-        ({"memory": None}, {}, "has none"),
-        ({}, {"mode": "staged"}, "staged mode needs"),
-        ({}, {"staged": FaissMemoryStore()}, "mode='staged'"),
-        ({"reflector": None}, {}, "needs a reflector"),
-        ({}, {"mode": "later"}, "'live' or 'staged'"),
+        ({}, {}, [1, 2, 1], "more than once"),
+        ({"memory": None}, {}, [1], "has none"),
+        ({}, {"memory": FaissMemoryStore()}, [1], "mode='staged'"),
+        ({}, {"mode": "later"}, [1], "'live' or 'staged'"),
     ],
 )
 def test_bad_arguments(
-    agent_kwargs: dict[str, Any], learn_kwargs: dict[str, Any], message: str
+    agent_kwargs: dict[str, Any], learner_kwargs: dict[str, Any], seeds: list[int], message: str
 ) -> None:
-    seeds = learn_kwargs.pop("seeds", [1])
+    agent = _agent(**agent_kwargs)
     with pytest.raises(ConfigError, match=message):
-        learn(_agent(**agent_kwargs), TinyEnvironment(), seeds, **learn_kwargs)
+        _learner(agent, **learner_kwargs).run(agent, TinyEnvironment(), seeds)
 
 
 def test_staged_store_must_differ_from_the_agents() -> None:
     agent = _agent()
     with pytest.raises(ConfigError, match="own memory"):
-        learn(agent, TinyEnvironment(), [1], mode="staged", staged=agent.memory)
+        _learner(agent, mode="staged").run(agent, TinyEnvironment(), [1])
 
 
 def test_learning_on_evaluation_seeds_warns(caplog: pytest.LogCaptureFixture) -> None:
+    agent = _agent()
     with caplog.at_level("WARNING", logger="dilu.learning"):
-        learn(_agent(), TinyEnvironment(), [PROTOCOL_SEEDS[0]], reflect=False)
+        _learner(agent, reflector=None).run(agent, TinyEnvironment(), [PROTOCOL_SEEDS[0]])
     assert "evaluation seeds" in caplog.text
 
 
@@ -605,7 +598,8 @@ def test_experience_ids_are_deterministic() -> None:
 
 def test_plot_learning_writes_a_png(tmp_path: Path) -> None:
     pytest.importorskip("matplotlib")
-    report = learn(_agent(), TinyEnvironment(), [0, 1, 2], reflect=False)
+    agent = _agent()
+    report = _learner(agent, reflector=None).run(agent, TinyEnvironment(), [0, 1, 2])
     path = plot_learning(report.episodes, tmp_path / "plot" / "learning.png")
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ConfigError):
@@ -708,7 +702,8 @@ def test_cli_bad_arguments(
 
 
 def test_a_same_key_memory_is_logged_as_a_replacement_not_growth(tmp_path: Path) -> None:
-    from dilu.learning import LearningReport, _store
+    from dilu.learning import LearningReport
+    from dilu.learning.learner import _store
     from dilu.memory.embedders import HashingEmbedder
 
     memory = FaissMemoryStore(embedder=HashingEmbedder(), path=tmp_path / "memory", dedupe=True)
@@ -779,7 +774,7 @@ def test_vetoes_become_correction_memories(tmp_path: Path) -> None:
     memory = FaissMemoryStore(path=tmp_path / "memory")
     agent = DriverAgent(llm, memory, safety=SafetyGuard())
     env = TinyEnvironment(decisions=10)
-    report = learn(agent, env, [0, 1, 2], reflect=False, keep_success=False)
+    report = Learner(memory, sampler=None).run(agent, env, [0, 1, 2])
     added = [a for e in report.episodes for a in e.added]
     assert added, "a driver that always speeds up was expected to be vetoed"
     assert {a.kind for a in added} == {ExperienceKind.CORRECTION}
@@ -793,5 +788,5 @@ def test_vetoes_become_correction_memories(tmp_path: Path) -> None:
     # With keep_vetoes=False the same episodes keep nothing.
     other = FaissMemoryStore(path=tmp_path / "other")
     plain = DriverAgent(llm, other, safety=SafetyGuard())
-    learn(plain, env, [0, 1, 2], reflect=False, keep_success=False, keep_vetoes=False)
+    Learner(other, sampler=None, keep_vetoes=False).run(plain, env, [0, 1, 2])
     assert len(other) == 0

@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Collection, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -19,7 +19,6 @@ from dilu.llm.base import LLMClient
 from dilu.memory.base import MemoryStore
 from dilu.policy import Policy
 from dilu.prompt import PromptBuilder
-from dilu.reflect.base import Reflector
 from dilu.safety import SafetyGuard
 from dilu.types import (
     Completion,
@@ -55,7 +54,6 @@ class DriverAgent(Policy):
         memory: the experience store to recall from; ``None`` drives zero-shot.
         descriptor: scene-to-text; defaults to `HighwayDescriptor`.
         decoder: text-to-action; defaults to `FinalLineDecoder` (one re-ask, then slow down).
-        reflector: turns crashed episodes into corrections (used by `learn`).
         few_shot: how many experiences to recall into each prompt.
         intention: the driving intention stated in every question.
         prompt_builder: the prompt layout; defaults to `PromptBuilder(intention=intention)`.
@@ -97,7 +95,6 @@ class DriverAgent(Policy):
         *,
         descriptor: Descriptor | None = None,
         decoder: ActionDecoder | None = None,
-        reflector: Reflector | None = None,
         few_shot: int = 3,
         intention: str = DEFAULT_INTENTION,
         prompt_builder: PromptBuilder | None = None,
@@ -135,7 +132,6 @@ class DriverAgent(Policy):
         self.memory = memory
         self.descriptor = descriptor
         self.decoder = decoder if decoder is not None else FinalLineDecoder()
-        self.reflector = reflector
         self.few_shot = few_shot
         self.prompt_builder = (
             prompt_builder if prompt_builder is not None else PromptBuilder(intention=intention)
@@ -356,12 +352,6 @@ class DriverAgent(Policy):
     ) -> EpisodeResult:
         """Drive one episode; see `dilu.episode.run_episode`."""
         return run_episode(self, env, seed, max_steps=max_steps, on_step=on_step, frames=frames)
-
-    def learn(self, env: Environment, seeds: Sequence[int], **kwargs: Any) -> Any:
-        """Run learning episodes and grow the memory; see `dilu.learning.learn`."""
-        from dilu.learning import learn
-
-        return learn(self, env, seeds, **kwargs)
 
 
 def sticky_shots(

@@ -224,10 +224,10 @@ def run(args: argparse.Namespace) -> int:
     """Run ``dilu learn``."""
     from dilu.agent import DriverAgent
     from dilu.envs.highway import HighwayEnvironment
-    from dilu.learning import LearningEpisode, learn, plot_learning, read_learning_log
+    from dilu.eval.plots import plot_learning
+    from dilu.learning import Learner, LearningEpisode, SuccessSampler, read_learning_log
     from dilu.progress import Progress
     from dilu.prompt import prompt_options
-    from dilu.reflect.success import SuccessSampler
 
     if args.max_steps is not None and args.max_steps < 1:
         raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
@@ -267,11 +267,16 @@ def run(args: argparse.Namespace) -> int:
     agent = DriverAgent(
         llm,
         memory,
-        reflector=build_reflector(args, llm),
         few_shot=args.few_shot,
         safety=build_guard(args),
         max_llm_failures=failure_limit,
         **prompt_options(args.description),
+    )
+    learner = Learner(
+        staged if staged is not None else memory,
+        build_reflector(args, llm),
+        sampler=sampler,
+        mode=args.mode,
     )
     config: dict[str, Any] = {
         "command": "learn",
@@ -329,15 +334,10 @@ def run(args: argparse.Namespace) -> int:
 
     env = HighwayEnvironment(setting)
     try:
-        report = learn(
+        report = learner.run(
             agent,
             env,
             seeds,
-            reflect=args.reflector != "none",
-            keep_success=sampler is not None,
-            success=sampler,
-            mode=args.mode,
-            staged=staged,
             out_dir=out,
             max_steps=args.max_steps,
             on_episode=on_episode,

@@ -1,4 +1,4 @@
-"""Plots of an evaluation report: success-steps box plots and success rates, as PNG and SVG.
+"""Plots of evaluations (success-steps box plots, success rates) and of learning runs.
 
 Figures are drawn on matplotlib's object API (no pyplot state), so plotting is safe
 in threads and never opens a window.
@@ -9,12 +9,16 @@ from __future__ import annotations
 import os
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, Literal
 
-from dilu.errors import MissingDependencyError
+from dilu.errors import ConfigError, MissingDependencyError
 from dilu.eval.report import EpisodeRecord, EvaluationReport
+from dilu.types import EpisodeOutcome, ExperienceKind
 
-__all__ = ["plot_success_rate", "plot_success_steps", "save_plots"]
+if TYPE_CHECKING:
+    from dilu.learning.records import LearningEpisode
+
+__all__ = ["plot_learning", "plot_success_rate", "plot_success_steps", "save_plots"]
 
 # matplotlib's tab10, then tab20's lighter shades: distinct for up to 20 agents.
 _PALETTE = (
@@ -27,12 +31,18 @@ _SHOT_COLOURS = _PALETTE
 _OTHER_COLOUR = "#B0B0B0"
 
 
-def _figure(width: float, height: float) -> Any:
+def _figure(
+    width: float,
+    height: float,
+    *,
+    layout: Literal["constrained", "tight"] = "constrained",
+    what: str = "Evaluation plots",
+) -> Any:
     try:
         from matplotlib.figure import Figure
     except ImportError as exc:
-        raise MissingDependencyError("matplotlib", "plots", "Evaluation plots") from exc
-    return Figure(figsize=(width, height), layout="constrained")
+        raise MissingDependencyError("matplotlib", "plots", what) from exc
+    return Figure(figsize=(width, height), layout=layout)
 
 
 def _max_decisions(records: Sequence[EpisodeRecord]) -> int:
@@ -203,3 +213,65 @@ def save_plots(report: EvaluationReport, folder: str | os.PathLike[str]) -> list
             fig.savefig(path, dpi=150)
             written.append(path)
     return written
+
+
+def plot_learning(episodes: Sequence[LearningEpisode], path: str | os.PathLike[str]) -> Path:
+    """Plot success steps per learning episode and the memory's size by kind, as a PNG.
+
+    Args:
+        episodes: learning-log entries (`dilu.learning.LearningEpisode`), in the order
+            they ran.
+        path: the PNG file to write.
+
+    Returns:
+        The path written.
+
+    Raises:
+        MissingDependencyError: matplotlib is not installed.
+        ConfigError: ``episodes`` is empty.
+    """
+    if not episodes:
+        raise ConfigError("plot_learning() got no episodes; run some learning episodes first")
+    fig = _figure(8, 6, layout="tight", what="Plotting a learning run")
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import MaxNLocator
+
+    xs = list(range(1, len(episodes) + 1))
+    outcome_colours = {
+        EpisodeOutcome.COMPLETED: "#2e7d32",
+        EpisodeOutcome.STOPPED: "#9e9e9e",
+        EpisodeOutcome.COLLISION: "#c62828",
+        EpisodeOutcome.ERROR: "#000000",
+    }
+    kind_colours = {
+        ExperienceKind.SEED: "#9e9e9e",
+        ExperienceKind.SUCCESS: "#1f77b4",
+        ExperienceKind.CORRECTION: "#ff7f0e",
+    }
+    top, bottom = fig.subplots(2, 1, sharex=True)
+    colours = [outcome_colours[e.outcome] for e in episodes]
+    steps = [e.success_steps for e in episodes]
+    top.bar(xs, steps, color=colours)
+    # A dot on every bar, so an episode that crashed at once (0 steps) still shows.
+    top.scatter(xs, steps, color=colours, s=12, zorder=3)
+    top.set_ylabel("success steps")
+    top.set_title(f"Learning on {episodes[0].setting} ({episodes[0].mode} mode)")
+    seen = [o for o in outcome_colours if any(e.outcome is o for e in episodes)]
+    top.legend(
+        handles=[Patch(color=outcome_colours[o], label=o.value) for o in seen],
+        loc="upper left",
+        fontsize="small",
+    )
+    base = [0] * len(episodes)
+    for kind, colour in kind_colours.items():
+        counts = [e.memory_by_kind.get(kind.value, 0) for e in episodes]
+        bottom.bar(xs, counts, bottom=base, color=colour, label=kind.value)
+        base = [b + c for b, c in zip(base, counts, strict=True)]
+    bottom.set_ylabel("memories after the episode")
+    bottom.set_xlabel("learning episode")
+    bottom.legend(loc="upper left", fontsize="small")
+    bottom.xaxis.set_major_locator(MaxNLocator(integer=True))
+    out = Path(path)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(out, dpi=120)
+    return out

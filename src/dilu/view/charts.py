@@ -15,7 +15,7 @@ OUTCOME_COLOURS = {
     "error": "#000000",
     "unfinished": "#bdbdbd",
 }
-"""The colour of each episode outcome, as `dilu.learning.plot_learning` draws them."""
+"""The colour of each episode outcome, as `dilu.eval.plots.plot_learning` draws them."""
 
 
 @dataclass(frozen=True)
