@@ -10,7 +10,7 @@ It runs the teacher on ``--episodes`` seeds with
 ``--kill-at`` episodes (one per CPU by default), it kills the worker node's whole process
 group with SIGKILL.
 Ray reruns the episodes the lost node was driving on the head node. The script then checks
-``episodes.jsonl``: every seed exactly once. If the run stopped instead (Ray gave up on a
+the episode log: every seed exactly once. If the run stopped instead (Ray gave up on a
 task), it resumes once into the same folder and checks again. Both nodes are stopped at
 the end; nothing else on the machine is touched (its own ports and temp folder).
 
@@ -24,6 +24,7 @@ is in docs/evaluation.md (Runners).
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import os
 import shutil
@@ -228,12 +229,12 @@ def main() -> int:
                     raise
         killed.set()
         watcher.join()
-        lines = (out / "episodes.jsonl").read_text(encoding="utf-8").splitlines()
-        counts = Counter(json.loads(line)["seed"] for line in lines)
+        lines = _logged_seeds(out)
+        counts = Counter(lines)
         on_worker, on_head = _attempts(attempts, worker_id), _attempts(attempts, head_id)
         say(
             f"{len(counts)} of {len(seeds)} seeds recorded, each {sorted(set(counts.values()))} "
-            f"time(s), in {runs} run(s); {len(lines)} lines in episodes.jsonl"
+            f"time(s), in {runs} run(s); {len(lines)} records in the episode log"
         )
         say(
             f"attempts: {len(on_worker) + len(on_head)} for {len(seeds)} episodes "
@@ -262,6 +263,16 @@ def _connect(ray: object, address: str) -> bool:
     except ConnectionError:
         return False
     return True
+
+
+def _logged_seeds(out: Path) -> list[int]:
+    """The seed of every record in the evaluation's episode log, repeats kept."""
+    for name in ("episodes.jsonl.gz", "episodes.jsonl"):  # compressed, or an older folder's
+        path = out / name
+        if path.exists():
+            with (gzip.open if name.endswith(".gz") else open)(path, "rt", encoding="utf-8") as f:
+                return [int(json.loads(line)["seed"]) for line in f if line.strip()]
+    return []
 
 
 def _attempts(attempts: Path, node: str) -> list[int]:

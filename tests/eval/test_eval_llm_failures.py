@@ -10,6 +10,7 @@ from dilu.config import HighwaySetting
 from dilu.envs.base import Environment
 from dilu.errors import LLMUnavailableError
 from dilu.eval import AgentSpec, OpenAILLMSpec, evaluate
+from dilu.eval.output import RunDirectory
 from dilu.testing import TinyEnvironment
 from dilu.testing.openai_server import Behaviour, FakeOpenAIServer
 
@@ -32,8 +33,7 @@ def test_an_llm_that_rejects_every_request_stops_the_evaluation(tmp_path: Path) 
             evaluate([_agent(server)], TINY, [1, 2, 3], env_factory=_tiny_env, output=tmp_path)
         asked = len(server.chat_requests)
     assert asked == 3
-    log = tmp_path / "episodes.jsonl"
-    assert not log.exists() or log.read_text() == "", "the stopped episode is not recorded"
+    assert RunDirectory(tmp_path).episodes.load() == {}, "the stopped episode is not recorded"
 
 
 def test_zero_drives_on_the_fallback_and_keeps_the_fingerprint(tmp_path: Path) -> None:
