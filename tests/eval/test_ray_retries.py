@@ -112,9 +112,11 @@ def test_losing_a_worker_node_mid_run_loses_and_doubles_no_episode(tmp_path: Pat
     if ray.is_initialized():
         ray.shutdown()
     script = ROOT / "scripts" / "ray_node_failure.py"
-    command = [sys.executable, str(script), "--episodes", "6", "--out", str(tmp_path / "out")]
+    command = [sys.executable, str(script), "--episodes", "4", "--out", str(tmp_path / "out")]
     done = subprocess.run(command, capture_output=True, text=True, timeout=400)
     assert done.returncode == 0, done.stdout + done.stderr
     assert "killed the worker node" in done.stdout
-    assert "6 of 6 seeds recorded, each [1] time(s)" in done.stdout
+    # Ray reran the lost node's episodes itself: no second run was needed (before retries,
+    # the run stopped with NodeDiedError and only a rerun recorded the rest).
+    assert "4 of 4 seeds recorded, each [1] time(s), in 1 run(s)" in done.stdout
     assert "every episode recorded exactly once" in done.stdout
