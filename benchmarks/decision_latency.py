@@ -42,8 +42,8 @@ from dilu.memory.base import Embedder
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.prompt import prompt_options
-from dilu.reflect.teacher import TeacherDriver
 from dilu.safety import SafetyGuard
+from dilu.teacher import TeacherDriver
 from dilu.types import Completion, GenerationSettings, Message, Scene, StepRecord
 
 sys.path.insert(0, str(Path(__file__).parent))

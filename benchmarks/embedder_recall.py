@@ -34,7 +34,7 @@ from dilu.config import resolve_setting
 from dilu.describe import HighwayDescriptor
 from dilu.envs.highway import HighwayEnvironment
 from dilu.memory.embedders import HashingEmbedder, SceneEmbedder, SentenceTransformerEmbedder
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.types import Action, Scene
 
 

@@ -29,7 +29,7 @@ import numpy as np
 from dilu.config import SETTINGS
 from dilu.envs.fast_road import supported
 from dilu.envs.highway import HighwayEnvironment
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.types import Action
 
 REPLAYED = ("teacher", "always-idle")

@@ -26,7 +26,7 @@ from pathlib import Path
 
 from dilu.config import SETTINGS
 from dilu.envs.highway import HighwayEnvironment
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.types import Action, Scene
 
 sys.path.insert(0, str(Path(__file__).parent))

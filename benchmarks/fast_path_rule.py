@@ -30,7 +30,7 @@ from dilu.describe.highway import HighwayDescriptor
 from dilu.fast_path import FastPath
 from dilu.memory.base import MemoryStore
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.types import Action, Experience, ExperienceKind, Provenance, Scene
 
 sys.path.insert(0, str(Path(__file__).parent))

@@ -26,8 +26,8 @@ from pathlib import Path
 
 from dilu.config import SETTINGS
 from dilu.envs.highway import HighwayEnvironment
-from dilu.reflect.teacher import TeacherDriver
 from dilu.safety import SafetyGuard
+from dilu.teacher import TeacherDriver
 from dilu.types import Action, Scene
 
 sys.path.insert(0, str(Path(__file__).parent))

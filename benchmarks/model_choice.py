@@ -36,7 +36,7 @@ from dilu.envs.highway import HighwayEnvironment
 from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.llm.models import PACKAGED_MODELS
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.types import (
     Action,
     Decision,

@@ -27,7 +27,7 @@ from dilu.describe.highway import HighwayDescriptor
 from dilu.envs.highway import HighwayEnvironment
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 
 sys.path.insert(0, str(Path(__file__).parent))
 from model_choice import SETTING, teacher_experiences  # noqa: E402

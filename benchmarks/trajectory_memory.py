@@ -40,7 +40,7 @@ from dilu.eval.protocol import Agents
 from dilu.memory.base import MemoryStore
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.policy import Policy
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.trajectories import (
     ImportOptions,
     TeacherExplainer,

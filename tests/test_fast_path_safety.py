@@ -143,7 +143,7 @@ def test_vetoes_become_corrections():
 
 
 def test_strict_guard_vetoes_a_plainly_safe_but_close_action():
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher import TeacherDriver
 
     scene = _scene([_car(1, 1, 140.0, 22.0)])  # 40 m ahead, 3 m/s slower
     teacher = TeacherDriver()
@@ -159,7 +159,7 @@ def test_strict_guard_vetoes_a_plainly_safe_but_close_action():
 
 
 def test_strict_guard_leaves_the_teachers_own_choice_and_slowing_alone():
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher import TeacherDriver
 
     scene = _scene([_car(1, 1, 140.0, 22.0)])
     teacher = TeacherDriver()

@@ -5,6 +5,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import pytest
+from pydantic import ValidationError
 
 from dilu.config import PROTOCOL_SPEED_LEVELS
 from dilu.decode import DECISION_PREFIX, FinalLineDecoder
@@ -13,9 +14,9 @@ from dilu.envs import HighwayEnvironment
 from dilu.episode import run_episode
 from dilu.errors import ConfigError
 from dilu.reflect.blame import crash_step, select_blamed_steps
-from dilu.reflect.forecast import ego_target_lane, level_index, target_speed
-from dilu.reflect.teacher import TeacherDriver
 from dilu.reflect.teacher_reflector import TeacherReflector, vet_correction
+from dilu.teacher import TeacherDriver, TeacherParams
+from dilu.teacher.forecast import ego_target_lane, level_index, target_speed
 from dilu.types import (
     Action,
     Decision,
@@ -100,7 +101,8 @@ def test_does_not_outrun_its_view(teacher: TeacherDriver) -> None:
     decision = teacher.decide(make_scene())
     assert decision.action is Action.IDLE
     assert "100 m view" in decision.raw_text
-    assert TeacherDriver(sight_check=False).decide(make_scene()).action is Action.FASTER
+    blind = TeacherDriver(TeacherParams(sight_check=False))
+    assert blind.decide(make_scene()).action is Action.FASTER
 
 
 def test_slows_for_a_close_slow_leader(teacher: TeacherDriver) -> None:
@@ -194,7 +196,7 @@ def test_assess_flags_unsafe_actions(
     verdict = teacher.assess(make_scene(others), action)
     assert not verdict.safe
     assert where in verdict.reason
-    assert verdict.min_gap_m is not None and verdict.min_gap_m < teacher.min_gap_m
+    assert verdict.min_gap_m is not None and verdict.min_gap_m < teacher.params.min_gap_m
     assert verdict.vehicle_id == 1
 
 
@@ -292,13 +294,13 @@ def test_compact_reasoning_states_the_leader_numbers() -> None:
     assert f"TTC {gap / closing:.1f} s" in first
 
 
-def test_constructor_rejects_bad_thresholds() -> None:
-    with pytest.raises(ConfigError, match="min_gap_m"):
-        TeacherDriver(min_gap_m=-1.0)
-    with pytest.raises(ConfigError, match="horizon_s"):
-        TeacherDriver(horizon_s=0.0)
-    with pytest.raises(ConfigError, match="cruise_speed_mps"):
-        TeacherDriver(cruise_speed_mps=0.0)
+def test_parameters_reject_bad_thresholds() -> None:
+    with pytest.raises(ValidationError, match="min_gap_m must be a number >= 0, got -1.0"):
+        TeacherParams(min_gap_m=-1.0)
+    with pytest.raises(ValidationError, match="horizon_s must be a positive number, got 0.0"):
+        TeacherParams(horizon_s=0.0)
+    with pytest.raises(ValidationError, match="cruise_speed_mps must be a positive speed or None"):
+        TeacherParams(cruise_speed_mps=0.0)
     with pytest.raises(ConfigError, match="reasoning must be 'full', 'compact' or 'brief'"):
         TeacherDriver(reasoning="short")  # type: ignore[arg-type]
 

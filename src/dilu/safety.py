@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict
 from dilu.types import Action, EpisodeResult, Experience, ExperienceKind, Provenance, Scene
 
 if TYPE_CHECKING:
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher.judge import SafetyJudge
 
 __all__ = ["SafetyGuard", "Veto", "veto_corrections"]
 
@@ -41,13 +41,14 @@ class SafetyGuard:
     safe; the stricter guard keeps the ego out of more of those.
 
     Args:
-        judge: the rule-based driver whose `assess` decides; defaults to `TeacherDriver()`.
+        judge: whose `assess`, `caution` and `decide` rule (any `SafetyJudge`); defaults
+            to `TeacherDriver()`.
         strict: also veto actions the teacher finds safe but too close for comfort.
     """
 
-    def __init__(self, judge: TeacherDriver | None = None, *, strict: bool = False) -> None:
+    def __init__(self, judge: SafetyJudge | None = None, *, strict: bool = False) -> None:
         if judge is None:
-            from dilu.reflect.teacher import TeacherDriver
+            from dilu.teacher.driver import TeacherDriver
 
             judge = TeacherDriver()
         self.judge = judge
@@ -76,24 +77,23 @@ class SafetyGuard:
         return Veto(proposed=action, replacement=best, reason=verdict.reason)
 
 
-def _margin(judge: TeacherDriver, scene: Scene, action: Action) -> tuple[bool, float, float]:
+def _margin(judge: SafetyJudge, scene: Scene, action: Action) -> tuple[bool, float, float]:
     a = judge.assess(scene, action)
     ttc = a.min_ttc_s if a.min_ttc_s is not None else math.inf
     gap = a.min_gap_m if a.min_gap_m is not None else math.inf
     return (a.safe, ttc, gap)
 
 
-def veto_corrections(
-    episode: EpisodeResult, judge: TeacherDriver | None = None
-) -> list[Experience]:
+def veto_corrections(episode: EpisodeResult, judge: SafetyJudge | None = None) -> list[Experience]:
     """Turn the vetoed decisions of ``episode`` into correction experiences.
 
     Each keeps the scenario the agent saw as its key, the action the guard put in
     place as its decision, and reasoning written by ``judge`` for that action, so
-    the LLM can learn what the guard had to fix.
+    the LLM can learn what the guard had to fix. ``judge`` (any `SafetyJudge`; defaults
+    to `TeacherDriver()`) writes the reasoning with its `explain`.
     """
     if judge is None:
-        from dilu.reflect.teacher import TeacherDriver
+        from dilu.teacher.driver import TeacherDriver
 
         judge = TeacherDriver()
     corrections = []

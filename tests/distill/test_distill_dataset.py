@@ -12,7 +12,7 @@ from dilu.envs.highway import HighwayEnvironment
 from dilu.errors import ConfigError
 from dilu.memory import load_seed_experiences
 from dilu.prompt import prompt_options
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.testing import ScriptedLLM
 
 

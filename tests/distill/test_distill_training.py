@@ -13,7 +13,7 @@ from dilu.agent import DriverAgent
 from dilu.distill import TrainingConfig, expert_samples, train, write_dataset
 from dilu.envs.highway import HighwayEnvironment
 from dilu.prompt import prompt_options
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher import TeacherDriver
 from dilu.testing import ScriptedLLM
 from dilu.types import DecodeStatus
 

@@ -262,7 +262,7 @@ def build_fast_path(args: argparse.Namespace) -> Any:
 
 def styled_teacher(args: argparse.Namespace) -> Any:
     """A `TeacherDriver` that writes in the run's reasoning style (compact with --compact)."""
-    from dilu.reflect.teacher import ReasoningStyle, TeacherDriver
+    from dilu.teacher import ReasoningStyle, TeacherDriver
 
     style: ReasoningStyle = "compact" if args.description == "compact" else "full"
     return TeacherDriver(reasoning=style)

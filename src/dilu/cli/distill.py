@@ -138,7 +138,7 @@ def _dataset(args: argparse.Namespace) -> int:
     from dilu.policy import Policy
     from dilu.progress import Progress
     from dilu.prompt import prompt_options
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher import TeacherDriver
 
     if args.seeds is None and not args.memory:
         raise ConfigError("give --seeds (expert episodes) or --memory (stores), or both")

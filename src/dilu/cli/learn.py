@@ -205,7 +205,7 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     """The reflector ``--reflector`` names."""
     if args.reflector == "none":
         return None
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher import TeacherDriver
 
     if args.reflector == "teacher":
         from dilu.reflect.teacher_reflector import TeacherReflector

@@ -29,7 +29,7 @@ if TYPE_CHECKING:
     from dilu.agent import DriverAgent
     from dilu.envs.base import Environment
     from dilu.policy import Policy
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher import TeacherDriver
 
 __all__ = [
     "DATASET_FILE",

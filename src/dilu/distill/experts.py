@@ -1,6 +1,6 @@
 """Experts that write distillation data: the privileged look-ahead planner.
 
-The rule-based teacher (`dilu.reflect.teacher.TeacherDriver`) decides from what the
+The rule-based teacher (`dilu.teacher.TeacherDriver`) decides from what the
 scene shows. `LookaheadPlanner` cheats, in the learning-by-cheating sense: it tries
 every available action in copies of the simulator, which know how every other
 vehicle will move, and keeps the one whose future goes best. That makes it a

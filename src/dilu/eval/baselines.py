@@ -20,8 +20,8 @@ def idle_agent() -> Policy:
 
 
 def teacher_agent() -> Policy:
-    """The rule-based expert driver (`dilu.reflect.teacher.TeacherDriver`)."""
-    from dilu.reflect.teacher import TeacherDriver
+    """The rule-based expert driver (`dilu.teacher.TeacherDriver`)."""
+    from dilu.teacher import TeacherDriver
 
     return TeacherDriver()
 

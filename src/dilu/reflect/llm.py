@@ -11,7 +11,7 @@ import json
 import logging
 import re
 from collections.abc import Callable, Sequence
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any
 
 from pydantic import BaseModel, ConfigDict
 
@@ -28,16 +28,17 @@ from dilu.types import (
     GenerationSettings,
     Message,
     Provenance,
-    Scene,
     StepRecord,
 )
+
+if TYPE_CHECKING:
+    from dilu.teacher.judge import SafetyCheck
 
 __all__ = [
     "REFLECTION_SYSTEM_PROMPT",
     "BlameRule",
     "LLMReflector",
     "ReflectionAnswer",
-    "SafetyCheck",
     "parse_reflection",
 ]
 
@@ -45,22 +46,6 @@ logger = logging.getLogger(__name__)
 
 BlameRule = Callable[[EpisodeResult], list[int]]
 """Chooses the decisions to blame for a crashed episode: episode in, step indices out."""
-
-
-class _Assessment(Protocol):
-    @property
-    def safe(self) -> bool: ...
-
-    @property
-    def reason(self) -> str: ...
-
-
-class SafetyCheck(Protocol):
-    """Anything that judges whether an action is safe in a scene (the teacher does)."""
-
-    def assess(self, scene: Scene, action: Action) -> _Assessment:
-        """Return an assessment with ``safe`` and ``reason``."""
-        ...
 
 
 REFLECTION_SYSTEM_PROMPT = """\
@@ -222,7 +207,8 @@ class LLMReflector(Reflector):
         max_corrections: the most blamed decisions (each one LLM request) per episode.
         judge: says whether a frame's decision is to blame (see `dilu.reflect.blame.Judge`).
         blame: replaces the whole rule: episode in, blamed step indices out.
-        teacher_check: when given, a correction it assesses as unsafe is refused.
+        teacher_check: when given (the teacher, or any `dilu.teacher.SafetyCheck`), a
+            correction it assesses as unsafe is refused.
         max_reasks: re-asks after an unusable answer.
         generation: generation settings of the reflection requests (the JSON schema
             is added per request).
@@ -288,7 +274,7 @@ class LLMReflector(Reflector):
 
     def _teacher(self) -> SafetyCheck:
         if self._default_teacher is None:
-            from dilu.reflect.teacher import TeacherDriver
+            from dilu.teacher.driver import TeacherDriver
 
             self._default_teacher = TeacherDriver()
         return self._default_teacher

@@ -14,7 +14,7 @@ from dilu.describe.highway import HighwayDescriptor
 from dilu.errors import ConfigError
 from dilu.reflect.base import Reflection, Reflector, Rejection
 from dilu.reflect.blame import crash_step, select_blamed_steps
-from dilu.reflect.teacher import TeacherDriver
+from dilu.teacher.judge import SafetyCheck, SafetyJudge
 from dilu.types import (
     Action,
     Decision,
@@ -55,7 +55,8 @@ class TeacherReflector(Reflector):
     (``unavailable-action``) or finds no safe action there (``no-safe-action``).
 
     Args:
-        teacher: the expert; a default `TeacherDriver` if omitted.
+        teacher: the expert whose `decide` and `assess` correct and blame (any
+            `SafetyJudge`); a default `TeacherDriver` if omitted.
         descriptor: describes frames whose decision carries no scenario text.
         lookback: decisions considered, the collision step included.
         max_corrections: the most corrections per episode.
@@ -67,7 +68,7 @@ class TeacherReflector(Reflector):
 
     def __init__(
         self,
-        teacher: TeacherDriver | None = None,
+        teacher: SafetyJudge | None = None,
         *,
         descriptor: Descriptor | None = None,
         lookback: int = 5,
@@ -78,7 +79,11 @@ class TeacherReflector(Reflector):
             raise ConfigError(f"lookback must be at least 1 decision, got {lookback}")
         if max_corrections < 1:
             raise ConfigError(f"max_corrections must be at least 1, got {max_corrections}")
-        self.teacher = teacher if teacher is not None else TeacherDriver()
+        if teacher is None:
+            from dilu.teacher.driver import TeacherDriver
+
+            teacher = TeacherDriver()
+        self.teacher: SafetyJudge = teacher
         self.descriptor = descriptor if descriptor is not None else HighwayDescriptor()
         self.lookback = lookback
         self.max_corrections = max_corrections
@@ -201,12 +206,12 @@ class TeacherReflector(Reflector):
         return f"{faulty.name} here led to a collision {when}; {better}"
 
 
-def vet_correction(experience: Experience, teacher: TeacherDriver) -> Rejection | None:
+def vet_correction(experience: Experience, teacher: SafetyCheck) -> Rejection | None:
     """Refuse a correction whose action the teacher finds plainly unsafe in its scene.
 
     Args:
         experience: the candidate memory; it must carry its `Scene` to be checked.
-        teacher: the judge.
+        teacher: the judge (the teacher, or any `SafetyCheck`).
 
     Returns:
         A ``teacher-unsafe`` rejection, or ``None`` when the action passes (or the

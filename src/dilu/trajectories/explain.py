@@ -16,7 +16,7 @@ from dilu.llm.base import LLMClient
 from dilu.types import Action, GenerationSettings, Message, ScenarioText, Scene
 
 if TYPE_CHECKING:
-    from dilu.reflect.teacher import TeacherDriver
+    from dilu.teacher import TeacherDriver
 
 __all__ = ["Explanation", "LLMExplainer", "ObservedDecisionExplainer", "TeacherExplainer"]
 
@@ -52,7 +52,7 @@ class TeacherExplainer(ObservedDecisionExplainer):
 
     def __init__(self, teacher: TeacherDriver | None = None) -> None:
         if teacher is None:
-            from dilu.reflect.teacher import TeacherDriver
+            from dilu.teacher import TeacherDriver
 
             teacher = TeacherDriver()
         self.teacher = teacher
