@@ -1,6 +1,6 @@
 """How often did the LLM's answers parse, need the constrained re-ask, or fall back? From records.
 
-Reads what runs already wrote, runs nothing: `dilu eval` output folders (``episodes.jsonl``)
+Reads what runs already wrote, runs nothing: `dilu eval` output folders (``episodes.jsonl.gz``)
 and `dilu learn` output folders (``episodes/seed-*.json``). Counts only decisions an LLM
 made (path ``llm``); rule, fast-path and baseline decisions are left out. Prints one row per
 source and agent, then the total, with the fallback rate the embedded-LLM issue bounds
@@ -19,7 +19,7 @@ from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
-from dilu.eval.output import EPISODES_FILE, EpisodeLog
+from dilu.eval.output import EpisodeLog, episodes_path
 from dilu.learning import EPISODES_DIR
 from dilu.types import DecisionPath, EpisodeResult
 
@@ -30,7 +30,7 @@ def _eval_rows(folder: Path) -> Iterator[tuple[str, str]]:
     """(agent, status) of every LLM decision in an eval folder's episode log."""
     # EpisodeLog reads the log as a resumed run does: a cut-off last line is skipped
     # and a retried episode counts once (its last line).
-    for record in EpisodeLog(folder / EPISODES_FILE).load().values():
+    for record in EpisodeLog(episodes_path(folder)).load().values():
         for status, path in zip(record.statuses, record.paths, strict=True):
             if path is DecisionPath.LLM:
                 yield record.agent.name, status.value
@@ -51,13 +51,13 @@ def count(folders: list[Path], agents: set[str] | None) -> dict[tuple[str, str],
     """Decode outcomes per (folder, agent)."""
     table: dict[tuple[str, str], Counter[str]] = {}
     for folder in folders:
-        if (folder / EPISODES_FILE).is_file():
+        if episodes_path(folder).is_file():
             rows = _eval_rows(folder)
         elif (folder / EPISODES_DIR).is_dir() and (folder / "config.json").is_file():
             rows = _learn_rows(folder)
         else:
             raise SystemExit(
-                f"{folder}: neither a 'dilu eval' folder (episodes.jsonl) nor a 'dilu learn' "
+                f"{folder}: neither a 'dilu eval' folder (episodes.jsonl.gz) nor a 'dilu learn' "
                 "folder (episodes/ and config.json)"
             )
         for agent, status in rows:

@@ -20,6 +20,8 @@ import sys
 from collections import Counter, defaultdict
 from pathlib import Path
 
+from dilu._io import read_lines
+from dilu.eval.output import episodes_path
 from dilu.prompt import reuse_order
 
 
@@ -55,7 +57,7 @@ def simulate(sequences, slots, order):
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("run", type=Path, help="a dilu eval output folder (episodes.jsonl)")
+    ap.add_argument("run", type=Path, help="a dilu eval output folder")
     ap.add_argument("--agent", required=True, help="agent name in the records")
     ap.add_argument("--memory", type=Path, required=True, help="the agent's memory folder")
     ap.add_argument("--slots", type=int, nargs="+", default=[1, 8, 16, 32, 64])
@@ -67,7 +69,7 @@ def main(argv=None):
             e = json.loads(line)
             created[e["id"]] = e["provenance"]["created_at"]
     sequences = defaultdict(list)
-    for line in (args.run / "episodes.jsonl").read_text().splitlines():
+    for line in read_lines(episodes_path(args.run)):
         r = json.loads(line)
         if r["agent"]["name"] != args.agent or not r.get("episode"):
             continue

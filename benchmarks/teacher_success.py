@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="protocol", help="protocol, 0-59 or 1,2,3")
     parser.add_argument("--env-id", default="highway-v0", choices=["highway-v0", "highway-fast-v0"])
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
-    parser.add_argument("--out", default=None, help="directory for episodes.jsonl (resumable)")
+    parser.add_argument("--out", default=None, help="an evaluation folder for the records (resumable)")
     args = parser.parse_args(argv)
     seeds = parse_seeds(args.seeds)
     started = time.perf_counter()

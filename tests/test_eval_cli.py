@@ -23,7 +23,7 @@ def test_ci_smoke_config_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
         "experiment.json",
         "config.toml",
         "versions.json",
-        "episodes.jsonl",
+        "episodes.jsonl.gz",
         "report.json",
         "report.md",
     ):
@@ -31,7 +31,7 @@ def test_ci_smoke_config_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixtur
     for name in ("success_steps", "success_rate"):
         assert (out / "plots" / f"{name}.png").stat().st_size > 1000
         assert (out / "plots" / f"{name}.svg").stat().st_size > 1000
-    records = EpisodeLog(out / "episodes.jsonl").load()
+    records = EpisodeLog(out / "episodes.jsonl.gz").load()
     assert len(records) == 12  # always-idle, teacher and two scripted agents x 3 seeds
     assert {r.env_id for r in records.values()} == {"highway-fast-v0"}
     assert all(r.decisions <= 5 for r in records.values())

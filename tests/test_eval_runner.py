@@ -1,11 +1,13 @@
 from __future__ import annotations
 
+import gzip
 import json
 import threading
 from pathlib import Path
 
 import pytest
 
+from dilu._io import read_lines
 from dilu.config import HighwaySetting
 from dilu.envs.base import Environment
 from dilu.errors import ConfigError, MissingDependencyError
@@ -117,21 +119,22 @@ def test_resume_skips_recorded_episodes(tmp_path: Path) -> None:
 
     first = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path, progress=progress)
     assert len(calls) == 3
-    lines = (tmp_path / "episodes.jsonl").read_text().splitlines()
+    log = tmp_path / "episodes.jsonl.gz"
+    lines = read_lines(log)
     assert len(lines) == 3
 
     again = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path, progress=progress)
     assert len(calls) == 3, "a rerun runs nothing"
     assert [r.model_dump() for r in again.records] == [r.model_dump() for r in first.records]
 
-    # Drop the middle episode and cut the last line short, as a crash would.
-    text = lines[0] + "\n" + lines[2][: len(lines[2]) // 2]
-    (tmp_path / "episodes.jsonl").write_text(text)
+    # Drop the middle episode and cut the last one short, as a crash would.
+    last = gzip.compress((lines[2] + "\n").encode())
+    log.write_bytes(gzip.compress((lines[0] + "\n").encode()) + last[: len(last) // 2])
     third = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path, progress=progress)
     assert sorted(calls[3:]) == [("idle", 202), ("idle", 303)]
     assert _comparable(third) == _comparable(first)
-    assert len(EpisodeLog(tmp_path / "episodes.jsonl").load()) == 3
-    for line in (tmp_path / "episodes.jsonl").read_text().splitlines():
+    assert len(EpisodeLog(log).load()) == 3
+    for line in gzip.decompress(log.read_bytes()).decode().splitlines():
         json.loads(line)
 
     # More seeds extend the same directory.
@@ -148,13 +151,14 @@ def _append_many(path: str, record_json: str, seeds: list[int]) -> None:
         log.append(record.model_copy(update={"seed": seed}))
 
 
-def test_processes_appending_to_one_log_write_whole_lines(tmp_path: Path) -> None:
+@pytest.mark.parametrize("name", ["episodes.jsonl.gz", "episodes.jsonl"])
+def test_processes_appending_to_one_log_write_whole_lines(tmp_path: Path, name: str) -> None:
     """Two evaluations of different agents into one folder must not cut each other's lines."""
     import multiprocessing
 
     report = evaluate(IDLE, TINY, SEEDS[:1], env_factory=tiny_env)
     big = report.records[0].model_copy(update={"error": "x" * 300_000})  # longer than a pipe
-    path = tmp_path / "episodes.jsonl"
+    path = tmp_path / name
     ctx = multiprocessing.get_context("fork")
     workers = [
         ctx.Process(
@@ -168,8 +172,7 @@ def test_processes_appending_to_one_log_write_whole_lines(tmp_path: Path) -> Non
     for p in workers:
         p.join(timeout=120)
         assert p.exitcode == 0
-    lines = path.read_text().splitlines()
-    assert len(lines) == 60
+    assert len(read_lines(path)) == 60
     assert len(EpisodeLog(path).load()) == 60
 
 
@@ -181,7 +184,7 @@ def test_report_only_runs_nothing(tmp_path: Path) -> None:
     )
     assert [r.key for r in report.records] == [("idle", "tiny", 101), ("idle", "tiny", 202)]
     assert report.notes == ["Partial: 4 of 6 episodes are not recorded yet (idle: 1, teacher: 3)."]
-    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 2
+    assert len(read_lines(tmp_path / "episodes.jsonl.gz")) == 2
 
 
 def test_resume_refuses_another_experiment_under_the_same_name(tmp_path: Path) -> None:
@@ -195,9 +198,9 @@ def test_resume_refuses_another_experiment_under_the_same_name(tmp_path: Path) -
 
 def test_a_corrupt_line_in_the_middle_is_an_error(tmp_path: Path) -> None:
     evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
-    path = tmp_path / "episodes.jsonl"
-    lines = path.read_text().splitlines()
-    path.write_text("not json\n" + lines[1] + "\n")
+    path = tmp_path / "episodes.jsonl.gz"
+    lines = read_lines(path)
+    path.write_bytes(gzip.compress(b"not json\n") + gzip.compress(lines[1].encode() + b"\n"))
     with pytest.raises(ConfigError, match="line 1"):
         evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
 
@@ -226,7 +229,7 @@ def test_error_episodes_are_recorded_and_retried(tmp_path: Path) -> None:
     finally:
         _Flaky.broken = True
     assert all(r.outcome is not EpisodeOutcome.ERROR for r in again.records)
-    assert len((tmp_path / "episodes.jsonl").read_text().splitlines()) == 4
+    assert len(read_lines(tmp_path / "episodes.jsonl.gz")) == 4
 
 
 def test_factories_by_name_and_by_policy_name() -> None:
@@ -344,3 +347,26 @@ def test_videos_on_request(tmp_path: Path) -> None:
     assert with_video.video == f"videos/idle/{FAST.name}-seed101.mp4"
     assert (tmp_path / with_video.video).stat().st_size > 1000
     assert without.video is None
+
+
+def test_full_records_store_each_prompt_message_once(tmp_path: Path, scripted: AgentSpec) -> None:
+    report = evaluate([scripted], FAST, SEEDS[:2], max_steps=3, output=tmp_path, detail="full")
+    prompts = [s.decision.prompt for r in report.records for s in r.episode.steps]
+    assert prompts and all(prompts)
+    messages = read_lines(tmp_path / "messages.jsonl.gz")
+    distinct = {(m.role, m.content) for p in prompts for m in p}
+    assert len(messages) == len(distinct) < sum(len(p) for p in prompts)
+    assert "prompt_ids" in read_lines(tmp_path / "episodes.jsonl.gz")[0]
+    again = EpisodeLog(tmp_path / "episodes.jsonl.gz").load()
+    assert [s.decision.prompt for r in again.values() for s in r.episode.steps] == prompts
+
+
+def test_an_older_plain_log_is_read_and_resumed(tmp_path: Path) -> None:
+    first = evaluate(IDLE, TINY, SEEDS[:2], env_factory=tiny_env, output=tmp_path)
+    log = tmp_path / "episodes.jsonl.gz"
+    plain = tmp_path / "episodes.jsonl"
+    plain.write_text("".join(line + "\n" for line in read_lines(log)))
+    log.unlink()
+    again = evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path)
+    assert not log.exists() and len(read_lines(plain)) == 3
+    assert [r.key for r in again.records][:2] == [r.key for r in first.records]

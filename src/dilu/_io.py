@@ -7,10 +7,12 @@ the old file or the complete new one, never a torn write.
 from __future__ import annotations
 
 import contextlib
+import gzip
 import hashlib
 import logging
 import os
 import secrets
+import zlib
 from collections.abc import Iterator
 from pathlib import Path
 from typing import BinaryIO
@@ -106,22 +108,28 @@ def atomic_write(path: Path) -> Iterator[BinaryIO]:
 def append_line(path: Path, line: str | bytes) -> None:
     """Append one line to a log file and flush it to disk, repairing a torn tail first.
 
+    A path ending in ``.gz`` gets each line as its own gzip member (gzip readers read
+    the concatenation as one stream), so appending never rewrites what is there.
+
     The file is locked while the line is written (``flock``, where the platform has it),
-    so several processes appending to one file write whole lines. A last line that a
-    crash left without its newline is cut before the new line goes in, so a killed
+    so several processes appending to one file write whole lines. A last line (or gzip
+    member) that a crash left incomplete is cut before the new one goes in, so a killed
     writer never glues its half line to the next one.
     """
     data = line.encode("utf-8") if isinstance(line, str) else line
     data = data.rstrip(b"\n") + b"\n"
+    packed = path.suffix == ".gz"
+    if packed:
+        data = gzip.compress(data, compresslevel=6, mtime=0)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
     try:
         lock_exclusive(fd)
         size = os.fstat(fd).st_size
-        if size and os.pread(fd, 1, size - 1) != b"\n":
-            whole = os.pread(fd, size, 0)
+        keep = _complete_members(os.pread(fd, size, 0)) if packed else _complete_lines(fd, size)
+        if keep != size:
             logger.warning("%s: dropping an incomplete last line", path)
-            os.ftruncate(fd, whole.rfind(b"\n") + 1)
+            os.ftruncate(fd, keep)
         view = memoryview(data)
         while view:
             view = view[os.write(fd, view) :]
@@ -130,15 +138,45 @@ def append_line(path: Path, line: str | bytes) -> None:
         os.close(fd)  # releases the lock
 
 
+def _complete_lines(fd: int, size: int) -> int:
+    """The length of the part of a plain log that ends in a newline."""
+    if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
+        return size
+    return os.pread(fd, size, 0).rfind(b"\n") + 1
+
+
+def _complete_members(data: bytes) -> int:
+    """The length of the leading run of complete gzip members in ``data``."""
+    view = memoryview(data)
+    pos = 0
+    while pos < len(view):
+        member = zlib.decompressobj(wbits=31)
+        used = 0
+        try:
+            while not member.eof and pos + used < len(view):
+                chunk = view[pos + used : pos + used + (1 << 16)]
+                member.decompress(chunk)
+                used += len(chunk) - len(member.unused_data)
+        except zlib.error:
+            return pos
+        if not member.eof:
+            return pos
+        pos += used
+    return pos
+
+
 def read_lines(path: Path) -> list[str]:
     """The complete lines of a log file written by `append_line` (none if it is missing).
 
-    A last line without its newline was cut short by a crash and is left out.
+    A ``.gz`` path is decompressed. A last line (or gzip member) cut short by a crash
+    is left out.
     """
     try:
         data = path.read_bytes()
     except FileNotFoundError:
         return []
+    if path.suffix == ".gz":
+        data = gzip.decompress(data[: _complete_members(data)]) if data else b""
     lines = data.split(b"\n")
     lines.pop()  # after the last newline: empty, or a torn line
     return [raw.decode("utf-8") for raw in lines if raw.strip()]

@@ -17,6 +17,7 @@ from pathlib import Path
 
 import pytest
 
+from dilu._io import read_lines
 from dilu.config import HighwaySetting
 from dilu.envs.base import Environment
 from dilu.errors import ConfigError
@@ -81,7 +82,7 @@ def test_a_dead_worker_is_replaced_and_its_episode_recorded_once(tmp_path: Path)
     )
     assert sorted(r.seed for r in report.records) == [101, 202]
     assert len(list(tries.iterdir())) == 3  # one crash, then each episode once
-    lines = (tmp_path / "out" / "episodes.jsonl").read_text().splitlines()
+    lines = read_lines(tmp_path / "out" / "episodes.jsonl.gz")
     assert len(lines) == 2
 
 

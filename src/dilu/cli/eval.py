@@ -154,14 +154,14 @@ def run(args: argparse.Namespace) -> int:
 
 def _planned(config: ExperimentConfig, out: Path, agents: list[str] | None) -> tuple[int, int]:
     """How many episodes the run covers, and how many of them ``out`` already records."""
-    from dilu.eval.output import EPISODES_FILE, EpisodeLog
+    from dilu.eval.output import EpisodeLog, episodes_path
 
     specs, _ = config.agent_specs()
     names = {s.name for s in specs if agents is None or s.name in agents}
     settings = {s.name for s in config.resolved_settings()}
     seeds = set(config.seeds)
     try:
-        records = EpisodeLog(out / EPISODES_FILE).load()
+        records = EpisodeLog(episodes_path(out)).load()
     except ConfigError:
         records = {}  # run_experiment reports a damaged file itself
     done = sum(

@@ -1,11 +1,13 @@
-"""The evaluation output directory: episode records as JSON Lines, resumable, plus run metadata.
+"""The evaluation output directory: compressed episode records, resumable, plus run metadata.
 
 Layout (docs/evaluation.md)::
 
     experiment.json   the resolved experiment config
     config.toml       the config file as given (or config.json)
     versions.json     Python, platform and package versions of the first run
-    episodes.jsonl    one `EpisodeRecord` per line, appended as episodes finish
+    episodes.jsonl.gz one `EpisodeRecord` per line (a gzip member each), appended as
+                      episodes finish; ``episodes.jsonl`` in older folders
+    messages.jsonl.gz prompt messages, once each, for records that keep prompts
     report.json       summaries, notes and records
     report.md         the markdown table
     plots/            PNG and SVG plots
@@ -14,6 +16,7 @@ Layout (docs/evaluation.md)::
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -24,15 +27,31 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from dilu._io import lock_exclusive
+from dilu._io import append_line, read_lines
 from dilu.errors import ConfigError
 from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
 
-__all__ = ["EPISODES_FILE", "EpisodeLog", "RunDirectory", "environment_versions"]
+__all__ = [
+    "EPISODES_FILE",
+    "LEGACY_EPISODES_FILE",
+    "MESSAGES_FILE",
+    "EpisodeLog",
+    "RunDirectory",
+    "compress_log",
+    "environment_versions",
+    "episodes_path",
+]
 
 logger = logging.getLogger(__name__)
 
-EPISODES_FILE = "episodes.jsonl"
+EPISODES_FILE = "episodes.jsonl.gz"
+"""The episode log of an evaluation folder: one gzip member per record."""
+
+LEGACY_EPISODES_FILE = "episodes.jsonl"
+"""The uncompressed log of folders written before records were compressed (still read)."""
+
+MESSAGES_FILE = "messages.jsonl.gz"
+"""Prompt messages of records that keep their prompts, each stored once by hash."""
 
 
 def environment_versions() -> dict[str, Any]:
@@ -57,11 +76,15 @@ def environment_versions() -> dict[str, Any]:
 
 
 class EpisodeLog:
-    """An append-only JSON Lines file of episode records.
+    """An append-only JSON Lines file of episode records, gzip-compressed when it ends in ``.gz``.
 
     A line cut short by a crash is dropped when the file is opened for appending,
     so a rerun continues cleanly. When a key appears on several lines (an errored
     episode that was retried), the last line wins.
+
+    Records that keep their prompts (``detail = "full"``) store each distinct prompt
+    message once, in ``messages.jsonl.gz`` beside the log, and refer to it by hash:
+    the system text and the recalled examples repeat in almost every prompt.
 
     Args:
         path: the file (created on the first append).
@@ -69,6 +92,8 @@ class EpisodeLog:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
+        self.messages_path = self.path.with_name(MESSAGES_FILE)
+        self._stored: set[str] = set()
 
     def load(self) -> dict[EpisodeKey, EpisodeRecord]:
         """The records in the file, by key.
@@ -78,22 +103,19 @@ class EpisodeLog:
         """
         if not self.path.exists():
             return {}
+        messages = self._messages()
         records: dict[EpisodeKey, EpisodeRecord] = {}
-        text = self.path.read_text(encoding="utf-8")
-        lines = text.split("\n")
-        for number, line in enumerate(lines, start=1):
-            if not line.strip():
-                continue
+        for number, line in enumerate(read_lines(self.path), start=1):
             try:
-                record = EpisodeRecord.model_validate_json(line)
-            except ValidationError as exc:
-                if number == len(lines):  # the last line, without its newline: cut short
-                    logger.warning("%s: ignoring an incomplete last line", self.path)
-                    continue
+                data = json.loads(line)
+                _expand_prompts(data, messages)
+                record = EpisodeRecord.model_validate(data)
+            except (ValueError, KeyError) as exc:
+                count = exc.error_count() if isinstance(exc, ValidationError) else 1
                 raise ConfigError(
-                    f"{self.path}, line {number}, is not an episode record ({exc.error_count()} "
+                    f"{self.path}, line {number}, is not an episode record ({count} "
                     "errors); delete that line (or the file) to rerun those episodes"
-                ) from exc
+                ) from None
             records[record.key] = record
         return records
 
@@ -102,29 +124,111 @@ class EpisodeLog:
 
         The file is locked while the line is written (``flock``, where the platform has
         it), so several processes evaluating different agents into the same directory
-        append whole lines and never cut each other's short.
+        append whole lines and never cut each other's short. New prompt messages are
+        written (and flushed) before the record that refers to them.
         """
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        line = (record.model_dump_json() + "\n").encode("utf-8")
-        fd = os.open(self.path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
-        try:
-            lock_exclusive(fd)
-            self._drop_partial_line(fd)
-            view = memoryview(line)
-            while view:
-                view = view[os.write(fd, view) :]
-            os.fsync(fd)
-        finally:
-            os.close(fd)  # releases the lock
+        data = record.model_dump(mode="json")
+        fresh = _refer_prompts(data)
+        if fresh:
+            if not self._stored:
+                self._stored = set(self._messages())
+            for digest, message in fresh.items():
+                if digest not in self._stored:
+                    append_line(self.messages_path, json.dumps({"id": digest, **message}))
+                    self._stored.add(digest)
+        append_line(self.path, json.dumps(data, separators=(",", ":")))
 
-    def _drop_partial_line(self, fd: int) -> None:
-        """Cut a last line a crash left without its newline (called under the lock)."""
-        size = os.fstat(fd).st_size
-        if size == 0 or os.pread(fd, 1, size - 1) == b"\n":
-            return
-        data = os.pread(fd, size, 0)
-        logger.warning("%s: dropping an incomplete last line", self.path)
-        os.ftruncate(fd, data.rfind(b"\n") + 1)
+    def _messages(self) -> dict[str, dict[str, str]]:
+        table: dict[str, dict[str, str]] = {}
+        for line in read_lines(self.messages_path):
+            entry = json.loads(line)
+            table[entry.pop("id")] = entry
+        return table
+
+
+def _message_id(message: dict[str, str]) -> str:
+    text = f"{message['role']}\x1f{message['content']}"
+    return hashlib.sha256(text.encode("utf-8")).hexdigest()[:20]
+
+
+def _refer_prompts(data: dict[str, Any]) -> dict[str, dict[str, str]]:
+    """Replace each decision's prompt by message ids; return the messages by id."""
+    table: dict[str, dict[str, str]] = {}
+    episode = data.get("episode") or {}
+    for step in episode.get("steps", []):
+        decision = step["decision"]
+        prompt = decision.pop("prompt", [])
+        if not prompt:
+            continue
+        ids = []
+        for message in prompt:
+            digest = _message_id(message)
+            table[digest] = message
+            ids.append(digest)
+        decision["prompt_ids"] = ids
+    return table
+
+
+def _expand_prompts(data: dict[str, Any], table: dict[str, dict[str, str]]) -> None:
+    """Undo `_refer_prompts` in place (KeyError: a referred message is missing)."""
+    episode = data.get("episode") or {}
+    for step in episode.get("steps", []):
+        decision = step["decision"]
+        ids = decision.pop("prompt_ids", None)
+        if ids is not None:
+            decision["prompt"] = [table[i] for i in ids]
+
+
+def compress_log(folder: Path) -> tuple[int, int]:
+    """Rewrite an older folder's plain ``episodes.jsonl`` as ``episodes.jsonl.gz``.
+
+    Every line is carried over in order (a retried episode's later line still wins),
+    the compressed log is checked to load the same records, and only then is the
+    plain file removed. Returns the sizes before and after, in bytes.
+
+    Raises:
+        ConfigError: the folder has no plain log, already has a compressed one, or
+            the two would not load the same.
+    """
+    plain, packed = folder / LEGACY_EPISODES_FILE, folder / EPISODES_FILE
+    if not plain.is_file():
+        raise ConfigError(f"{folder} holds no {LEGACY_EPISODES_FILE} to compress")
+    if packed.exists():
+        raise ConfigError(f"{folder} already holds {EPISODES_FILE}; nothing to compress")
+    tmp = folder / f".tmp-{os.getpid()}-{EPISODES_FILE}"  # still ends in .gz
+    tmp.unlink(missing_ok=True)
+    target = EpisodeLog(tmp)
+    target.messages_path = folder / MESSAGES_FILE
+    for number, line in enumerate(read_lines(plain), start=1):
+        try:
+            target.append(EpisodeRecord.model_validate_json(line))
+        except ValidationError:
+            tmp.unlink(missing_ok=True)
+            raise ConfigError(f"{plain}, line {number}, is not an episode record") from None
+    before = EpisodeLog(plain).load()
+    after = EpisodeLog(tmp)
+    after.messages_path = target.messages_path
+    if {k: r.model_dump() for k, r in after.load().items()} != {
+        k: r.model_dump() for k, r in before.items()
+    }:
+        tmp.unlink(missing_ok=True)
+        raise ConfigError(f"compressing {plain} would change its records; left as it is")
+    size = plain.stat().st_size
+    os.replace(tmp, packed)
+    plain.unlink()
+    return size, packed.stat().st_size
+
+
+def episodes_path(folder: Path) -> Path:
+    """The episode log of an evaluation folder: ``episodes.jsonl.gz``, or an older plain one.
+
+    Folders written before records were compressed keep their ``episodes.jsonl`` (and
+    resume into it); new folders get the compressed file.
+    """
+    plain = folder / LEGACY_EPISODES_FILE
+    if plain.exists() and not (folder / EPISODES_FILE).exists():
+        return plain
+    return folder / EPISODES_FILE
 
 
 class RunDirectory:
@@ -139,7 +243,7 @@ class RunDirectory:
         if self.root.exists() and not self.root.is_dir():
             raise ConfigError(f"output path {self.root} exists and is not a directory")
         self.root.mkdir(parents=True, exist_ok=True)
-        self.episodes = EpisodeLog(self.root / EPISODES_FILE)
+        self.episodes = EpisodeLog(episodes_path(self.root))
 
     @property
     def plots(self) -> Path:

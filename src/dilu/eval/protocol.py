@@ -83,7 +83,7 @@ def evaluate(
         runner: ``sequential``, ``thread``, ``process``, ``ray`` or a `Runner`.
         workers: episodes at once (thread and Ray runners) or processes (process runner).
         threads: episodes at once per process (process runner).
-        output: a directory to append records to (``episodes.jsonl``) and resume
+        output: a directory to append records to (``episodes.jsonl.gz``) and resume
             from; episodes already recorded there are not run again.
         env_factory: makes the environment of each episode (picklable for process
             and Ray runners).
@@ -281,7 +281,7 @@ def _reusable(
                 f"the output directory already holds episode {_key(task)} of a different "
                 f"experiment (agent, setting, limit or detail differ) under agent name "
                 f"{task.info.name!r}; write to another directory, rename the agent, or delete "
-                "episodes.jsonl to start over"
+                "its episodes.jsonl.gz to start over"
             )
         if retry_errors and record.outcome is EpisodeOutcome.ERROR:
             continue

@@ -400,7 +400,7 @@ class ServedFolder:
     def _signature(self) -> tuple[Any, ...]:
         names = {
             "drive": [DRIVE_DECISIONS, "summary.json"],
-            "eval": [_episodes_file()],
+            "eval": [_eval_log_name(self.root)],
             "learn": ["learning.jsonl"],
             "store": [],
         }[self.kind]
@@ -414,9 +414,9 @@ class ServedFolder:
         return tuple(out)
 
     def _eval_episodes(self) -> _Episodes:
-        from dilu.eval.output import EpisodeLog
+        from dilu.eval.output import EpisodeLog, episodes_path
 
-        records = EpisodeLog(self.root / _episodes_file()).load()
+        records = EpisodeLog(episodes_path(self.root)).load()
         entries: list[EpisodeEntry] = []
         load: dict[str, Callable[[], EpisodeView]] = {}
         for record in records.values():
@@ -566,14 +566,14 @@ class ServedFolder:
         return list(read_learning_log(self.root))
 
 
-def _episodes_file() -> str:
-    from dilu.eval.output import EPISODES_FILE
+def _eval_log_name(root: Path) -> str:
+    from dilu.eval.output import episodes_path
 
-    return EPISODES_FILE
+    return episodes_path(root).name
 
 
 def _detect(root: Path) -> FolderKind:
-    from dilu.eval.output import EPISODES_FILE
+    from dilu.eval.output import EPISODES_FILE, episodes_path
     from dilu.learning import LOG_NAME
     from dilu.memory.faiss_store import MANIFEST_NAME
 
@@ -581,7 +581,7 @@ def _detect(root: Path) -> FolderKind:
         return "store"
     if (root / LOG_NAME).is_file() or (root / "run.json").is_file():
         return "learn"
-    if (root / "experiment.json").is_file() or (root / EPISODES_FILE).is_file():
+    if (root / "experiment.json").is_file() or episodes_path(root).is_file():
         return "eval"
     config = _read_json(root / "config.json") or {}
     if (root / DRIVE_DECISIONS).is_file() or config.get("command") == "drive":
