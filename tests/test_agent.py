@@ -224,7 +224,7 @@ def test_compact_prompt_options_on_the_real_descriptor():
     assert d.prompt[0].content == COMPACT_SYSTEM_PROMPT
     assert d.prompt[-1].content.startswith("Road: ")
     assert prompt_options()["redescribe_examples"] is False
-    with pytest.raises(ConfigError, match="description must be 'full' or 'compact'"):
+    with pytest.raises(ConfigError, match="description must be 'full', 'compact' or 'brief'"):
         prompt_options("tiny")
 
 
