@@ -8,12 +8,12 @@ exactly. Prints per setting the median step time of each, their ratio, and how m
 were identical.
 
 With ``--replay FILE`` it instead replays the teacher's and always-IDLE's episodes of an
-evaluation's ``episodes.jsonl`` (``results/protocol/episodes.jsonl``) with the fast road
+evaluation's episode log (``results/protocol/episodes.jsonl.gz``) with the fast road
 and checks that every recorded action and ego speed comes out the same.
 
 Run (about 0.5 s per step pair on a 2-core machine):
     PYTHONPATH=src python benchmarks/env_step.py --seeds 500-504 > /tmp/logs/env_step.log
-    PYTHONPATH=src python benchmarks/env_step.py --replay results/protocol/episodes.jsonl
+    PYTHONPATH=src python benchmarks/env_step.py --replay results/protocol/episodes.jsonl.gz
 """
 
 from __future__ import annotations
@@ -26,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from dilu._io import read_lines
 from dilu.config import SETTINGS
 from dilu.envs.fast_road import supported
 from dilu.envs.highway import HighwayEnvironment
@@ -46,7 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS))
     ap.add_argument("--seeds", default="500-504", help="A-B (inclusive)")
-    ap.add_argument("--replay", type=Path, default=None, help="an evaluation's episodes.jsonl")
+    ap.add_argument("--replay", type=Path, default=None, help="an evaluation's episode log")
     args = ap.parse_args(argv)
     if not supported():
         print("this highway-env version is not one FastRoad supports; nothing to compare")
@@ -95,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def replay(path: Path) -> int:
     """Drive the recorded teacher and always-IDLE episodes again and compare them."""
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    records = [json.loads(line) for line in read_lines(path)]
     records = [r for r in records if r["agent"]["name"] in REPLAYED]
     envs: dict[str, HighwayEnvironment] = {}
     teacher = TeacherDriver()
