@@ -1,8 +1,9 @@
 """Per-episode evaluation records, the protocol's metrics over them, and the typed report.
 
 An `EpisodeRecord` is what one JSON line of an evaluation holds; `EvaluationReport`
-aggregates records per agent and setting into the metrics of docs/protocol.md and
-renders them as a markdown table or pandas DataFrames.
+aggregates records per agent and setting into the metrics of docs/protocol.md, and the
+safety exposure of docs/evaluation.md, and renders them as markdown tables or pandas
+DataFrames.
 """
 
 from __future__ import annotations
@@ -18,19 +19,33 @@ from typing import TYPE_CHECKING, Any, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from dilu.describe.neighbours import find_neighbours
 from dilu.errors import MissingDependencyError
-from dilu.types import Action, DecisionPath, DecodeStatus, EpisodeOutcome, EpisodeResult
+from dilu.types import (
+    Action,
+    DecisionPath,
+    DecodeStatus,
+    EpisodeOutcome,
+    EpisodeResult,
+    Scene,
+    StepRecord,
+)
 
 if TYPE_CHECKING:
     import pandas as pd
 
 __all__ = [
+    "HARD_BRAKE_MPS2",
+    "HEADWAY_LIMIT_S",
+    "LEADER_RANGE_M",
+    "TTC_LIMIT_S",
     "VOLATILE_FIELDS",
     "AgentInfo",
     "Detail",
     "EpisodeKey",
     "EpisodeRecord",
     "EvaluationReport",
+    "Exposure",
     "Quartiles",
     "Summary",
     "fingerprint",
@@ -69,8 +84,92 @@ and scripted (or otherwise deterministic) model, whichever runner ran it; see
 """
 
 
+TTC_LIMIT_S = 2.0
+"""A decision is exposed when its time to collision with the leader is below this (s)."""
+
+HEADWAY_LIMIT_S = 1.0
+"""A decision is exposed when its time headway to the leader (gap / ego speed) is below this (s)."""
+
+HARD_BRAKE_MPS2 = 3.0
+"""A hard brake: the ego's mean deceleration between two decisions above this (m/s²)."""
+
+LEADER_RANGE_M = 100.0
+"""How far ahead (centre to centre, m) a vehicle in the ego's lane counts as its leader."""
+
+
 class _Model(BaseModel):
     model_config = ConfigDict(extra="forbid")
+
+
+class Exposure(_Model):
+    """How much one episode exposed the ego to risk, from its per-decision series.
+
+    Attributes:
+        decisions: decisions counted.
+        ttc_under: decisions whose time to collision with the leader (the nearest
+            vehicle ahead in the ego's lane, gap over closing speed) was below
+            `TTC_LIMIT_S`; a leader that is not closing in is not a risk.
+        headway_under: decisions whose time headway to the leader (bumper-to-bumper
+            gap over the ego's speed) was below `HEADWAY_LIMIT_S`.
+        hard_brakes: intervals between consecutive decisions in which the ego's speed
+            fell faster than `HARD_BRAKE_MPS2` on average.
+        distance_m: how far the ego moved along the road from its first decision to
+            its last.
+    """
+
+    decisions: int
+    ttc_under: int
+    headway_under: int
+    hard_brakes: int
+    distance_m: float
+
+
+def _leader_series(
+    scenes: Sequence[Scene],
+) -> tuple[list[float], list[float], list[float | None], list[float | None]]:
+    """Each scene's time, ego position, and gap and closing speed to the leader, if any."""
+    times, positions = [], []
+    gaps: list[float | None] = []
+    closing: list[float | None] = []
+    for scene in scenes:
+        leader = find_neighbours(scene, LEADER_RANGE_M)["ahead"]
+        times.append(scene.time)
+        positions.append(scene.ego.x)
+        gaps.append(leader.gap_m if leader is not None else None)
+        closing.append(leader.closing_speed_mps if leader is not None else None)
+    return times, positions, gaps, closing
+
+
+def _exposure(
+    speeds: Sequence[float],
+    times: Sequence[float],
+    positions: Sequence[float],
+    gaps: Sequence[float | None],
+    closing: Sequence[float | None],
+) -> Exposure:
+    ttc_under = headway_under = 0
+    for speed, gap, rate in zip(speeds, gaps, closing, strict=True):
+        if gap is None:
+            continue
+        # Compared as products so that a stopped ego or a leader not closing in needs no
+        # division: TTC = max(gap, 0) / closing, headway = gap / speed.
+        if rate is not None and rate > 0 and max(gap, 0.0) < TTC_LIMIT_S * rate:
+            ttc_under += 1
+        if gap < HEADWAY_LIMIT_S * max(speed, 0.0):
+            headway_under += 1
+    hard_brakes = 0
+    for i in range(1, len(speeds)):
+        dt = times[i] - times[i - 1]
+        if dt > 0 and (speeds[i - 1] - speeds[i]) / dt > HARD_BRAKE_MPS2:
+            hard_brakes += 1
+    distance = positions[-1] - positions[0] if positions else 0.0
+    return Exposure(
+        decisions=len(speeds),
+        ttc_under=ttc_under,
+        headway_under=headway_under,
+        hard_brakes=hard_brakes,
+        distance_m=distance,
+    )
 
 
 class AgentInfo(_Model):
@@ -119,6 +218,14 @@ class EpisodeRecord(_Model):
         completion_tokens: each decision's completion tokens.
         statuses: how each decision's action was decoded.
         paths: which part of the agent made each decision.
+        times: the simulated time (s) at each decision; ``None`` in records written
+            before dilu kept it (as for the three series below).
+        positions: the ego's position along the road (m) at each decision.
+        leader_gaps: the bumper-to-bumper gap (m) to the leader, the nearest vehicle
+            ahead in the ego's lane within `LEADER_RANGE_M`, at each decision;
+            ``None`` for a decision with no leader.
+        leader_closing: how fast that gap closed (m/s, negative when opening) at each
+            decision; ``None`` for a decision with no leader.
         vetoed: how many decisions a safety check replaced.
         wall_seconds: the episode's wall-clock duration.
         started_at: when it started (UTC).
@@ -146,6 +253,10 @@ class EpisodeRecord(_Model):
     completion_tokens: list[int] = Field(default_factory=list)
     statuses: list[DecodeStatus] = Field(default_factory=list)
     paths: list[DecisionPath] = Field(default_factory=list)
+    times: list[float] | None = None
+    positions: list[float] | None = None
+    leader_gaps: list[float | None] | None = None
+    leader_closing: list[float | None] | None = None
     vetoed: int = 0
     wall_seconds: float = 0.0
     started_at: datetime
@@ -179,6 +290,7 @@ class EpisodeRecord(_Model):
                 step.decision.prompt = []
         else:
             kept = result
+        times, positions, gaps, closing = _leader_series([s.scene for s in steps])
         return cls(
             agent=agent,
             setting=setting if setting is not None else result.setting,
@@ -200,6 +312,10 @@ class EpisodeRecord(_Model):
             completion_tokens=[s.decision.completion_tokens for s in steps],
             statuses=[s.decision.status for s in steps],
             paths=[s.decision.path for s in steps],
+            times=times,
+            positions=positions,
+            leader_gaps=gaps,
+            leader_closing=closing,
             vetoed=sum(1 for s in steps if s.decision.vetoed),
             wall_seconds=result.wall_seconds,
             started_at=result.started_at,
@@ -225,6 +341,27 @@ class EpisodeRecord(_Model):
     def mean_speed(self) -> float | None:
         """The ego's mean speed over its decisions (m/s), or ``None`` with no decisions."""
         return float(np.mean(self.speeds)) if self.speeds else None
+
+    def exposure(self) -> Exposure | None:
+        """The episode's safety exposure, or ``None`` when the record cannot tell.
+
+        Records keep the series it needs. For a record written before they did, it is
+        computed from the scenes of the kept episode; a record with neither (detail
+        ``summary``) gives ``None``: unknown, never zero.
+        """
+        times, positions = self.times, self.positions
+        gaps, closing = self.leader_gaps, self.leader_closing
+        if times is not None and positions is not None and gaps is not None and closing is not None:
+            n = len(self.speeds)
+            if n == self.decisions and all(len(x) == n for x in (times, positions, gaps, closing)):
+                return _exposure(self.speeds, times, positions, gaps, closing)
+        steps: list[StepRecord] | None = self.episode.steps if self.episode else None
+        if steps is not None and len(steps) == self.decisions:
+            speeds = [s.scene.ego.speed for s in steps]
+            return _exposure(speeds, *_leader_series([s.scene for s in steps]))
+        if self.decisions == 0:
+            return _exposure([], [], [], [], [])
+        return None
 
     def comparable(self) -> dict[str, Any]:
         """The record as JSON data without the `VOLATILE_FIELDS`.
@@ -329,6 +466,15 @@ class Summary(_Model):
         fallback: decisions that fell back to the safe default.
         vetoed: decisions a safety check replaced.
         memory_path: decisions taken by the memory fast path without the LLM.
+        ttc_under_2s: share of decisions whose time to collision with the leader was
+            below `TTC_LIMIT_S` (see `Exposure`); ``None`` when unknown.
+        headway_under_1s: share of decisions whose time headway to the leader was below
+            `HEADWAY_LIMIT_S`; ``None`` when unknown.
+        hard_brakes: hard brakes over all episodes (`HARD_BRAKE_MPS2`); ``None`` when
+            unknown.
+        distance_m: mean distance travelled per episode (m); ``None`` when unknown.
+            The four safety fields are unknown when any record of the group is (see
+            `EpisodeRecord.exposure`), so a share never leaves episodes out silently.
     """
 
     agent: AgentInfo
@@ -353,6 +499,10 @@ class Summary(_Model):
     fallback: int
     vetoed: int
     memory_path: int
+    ttc_under_2s: float | None = None
+    headway_under_1s: float | None = None
+    hard_brakes: int | None = None
+    distance_m: float | None = None
 
 
 def summarise(records: Sequence[EpisodeRecord]) -> Summary:
@@ -376,6 +526,9 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
     speeds = [s for s in (r.mean_speed for r in records) if s is not None]
     successes = sum(1 for r in records if r.succeeded)
     low, high = wilson_interval(successes, n)
+    exposures = [r.exposure() for r in records]
+    known = [e for e in exposures if e is not None] if None not in exposures else []
+    exposed = sum(e.decisions for e in known)
     return Summary(
         agent=first.agent,
         setting=first.setting,
@@ -399,6 +552,10 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
         fallback=statuses.count(DecodeStatus.FALLBACK),
         vetoed=sum(r.vetoed for r in records),
         memory_path=sum(1 for r in records for p in r.paths if p is DecisionPath.MEMORY),
+        ttc_under_2s=sum(e.ttc_under for e in known) / exposed if exposed else None,
+        headway_under_1s=sum(e.headway_under for e in known) / exposed if exposed else None,
+        hard_brakes=sum(e.hard_brakes for e in known) if known else None,
+        distance_m=float(np.mean([e.distance_m for e in known])) if known else None,
     )
 
 
@@ -467,6 +624,10 @@ class EvaluationReport(_Model):
     def to_dataframe(self) -> pd.DataFrame:
         """One row per episode: agent, setting, seed, outcome and per-episode metrics.
 
+        The safety columns (``ttc_under_2s``, ``headway_under_1s``: shares of the
+        episode's decisions; ``hard_brakes``; ``distance_m``) are empty where the record
+        cannot tell (`EpisodeRecord.exposure`).
+
         Raises:
             MissingDependencyError: pandas is not installed.
         """
@@ -493,6 +654,7 @@ class EvaluationReport(_Model):
                 "fallbacks": r.statuses.count(DecodeStatus.FALLBACK),
                 "error": r.error,
                 "wall_seconds": r.wall_seconds,
+                **_exposure_columns(r.exposure()),
             }
             for r in self.records
         ]
@@ -519,7 +681,9 @@ class EvaluationReport(_Model):
         """The metrics as a markdown table, one row per (agent, setting), notes below.
 
         A last column, vetoed / fast path, appears when any agent had a safety veto or a
-        fast-path decision.
+        fast-path decision. A second table gives the safety exposure, one row per
+        (setting, agent), so that agents on one setting sit together; ``–`` marks what
+        the records cannot tell.
         """
         summaries = self.summaries()
         guarded = any(s.vetoed or s.memory_path for s in summaries)
@@ -545,6 +709,8 @@ class EvaluationReport(_Model):
         if not summaries:
             lines.append("| (no episodes) |" + " |" * 10)
         text = "\n".join(lines) + "\n"
+        if summaries:
+            text += "\n" + _exposure_table(summaries)
         if self.notes:
             text += "\n" + "\n".join(f"- {note}" for note in self.notes) + "\n"
         return text
@@ -567,6 +733,38 @@ class EvaluationReport(_Model):
 
     def _repr_markdown_(self) -> str:
         return self.to_markdown()
+
+
+def _exposure_columns(exposure: Exposure | None) -> dict[str, float | int | None]:
+    if exposure is None:
+        return dict.fromkeys(("ttc_under_2s", "headway_under_1s", "hard_brakes", "distance_m"))
+    n = exposure.decisions
+    return {
+        "ttc_under_2s": exposure.ttc_under / n if n else None,
+        "headway_under_1s": exposure.headway_under / n if n else None,
+        "hard_brakes": exposure.hard_brakes,
+        "distance_m": exposure.distance_m,
+    }
+
+
+def _exposure_table(summaries: Sequence[Summary]) -> str:
+    """The safety exposure of each (setting, agent) as a markdown table."""
+    ttc, headway = f"TTC < {TTC_LIMIT_S:g} s", f"headway < {HEADWAY_LIMIT_S:g} s"
+    lines = [
+        f"| setting | agent | decisions | {ttc} | {headway} | hard brakes "
+        "| distance / episode (m) |",
+        "|" + "---|" * 7,
+    ]
+    settings = list(dict.fromkeys(s.setting for s in summaries))
+    for setting in settings:
+        for s in (x for x in summaries if x.setting == setting):
+            brakes = "–" if s.hard_brakes is None else str(s.hard_brakes)
+            lines.append(
+                f"| {s.setting} | {s.agent.name} | {s.decisions} "
+                f"| {_fmt(s.ttc_under_2s, '.1%')} | {_fmt(s.headway_under_1s, '.1%')} "
+                f"| {brakes} | {_fmt(s.distance_m, '.0f')} |"
+            )
+    return "\n".join(lines) + "\n"
 
 
 def fingerprint(data: Any) -> str:
