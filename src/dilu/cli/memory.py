@@ -1,4 +1,7 @@
-"""``dilu memory``: create, inspect, search, export, import and merge experience stores."""
+"""``dilu memory``: create, inspect, search, export, import and merge experience stores.
+
+It also imports the DiLu paper's own memory (``import-dilu``) and recorded trajectories.
+"""
 
 from __future__ import annotations
 
@@ -121,6 +124,31 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     merge.add_argument("sources", type=Path, nargs="+", help="stores to read from")
     _embedder_option(merge, for_new=True)
     merge.set_defaults(func=_merge)
+
+    paper = actions.add_parser(
+        "import-dilu",
+        help="add the DiLu paper's own memory (the official repository's memories/20_mem)",
+        description="Reads a Chroma 0.3 parquet folder of the official DiLu code "
+        "(chroma-embeddings.parquet), re-embeds each memory's scene description with the "
+        "store's embedder and saves. The paper's memories have no scene, so the store needs "
+        "a text embedder. Rows that cannot be used are listed, one line each; a file with "
+        "no usable row writes nothing. See docs/memory.md.",
+    )
+    paper.add_argument("dir", type=Path, help="the store (created if missing)")
+    paper.add_argument(
+        "path", type=Path, help="the memories/20_mem folder or its chroma-embeddings.parquet"
+    )
+    paper.add_argument(
+        "--embedder",
+        default="text",
+        help="embedder of a store created here: text (all-MiniLM-L6-v2, default), hashing, "
+        "text:MODEL_OR_PATH or a full text embedder id; scene embedders cannot embed these "
+        "memories",
+    )
+    paper.add_argument(
+        "--collection", default=None, help="the collection to read when the file holds several"
+    )
+    paper.set_defaults(func=_import_dilu)
 
 
 def _embedder_option(parser: argparse.ArgumentParser, for_new: bool = False) -> None:
@@ -320,6 +348,54 @@ def _import(args: argparse.Namespace) -> int:
         f"imported {len(experiences)} experiences into {args.dir}{note}: "
         f"{before} -> {len(store)} stored"
     )
+    return 0
+
+
+def _import_dilu(args: argparse.Namespace) -> int:
+    from dilu.memory.embedders import SceneEmbedder, make_embedder
+    from dilu.memory.faiss_layout import read_manifest_if_any
+    from dilu.memory.faiss_store import FaissMemoryStore
+    from dilu.memory.paper import read_paper_memory
+    from dilu.progress import Progress
+
+    # The file and the embedder are checked before the store is made, so a refused import
+    # writes nothing.
+    paper = read_paper_memory(args.path, collection=args.collection)
+    if args.dir.is_file():
+        raise ConfigError(f"{args.dir} is a file, not a memory store folder; pass a folder")
+    created = read_manifest_if_any(args.dir) is None
+    store = FaissMemoryStore.open(args.dir) if not created else None
+    embedder = store.embedder if store is not None else make_embedder(args.embedder)
+    if isinstance(embedder, SceneEmbedder):
+        where = f"--embedder {args.embedder}" if created else str(args.dir)
+        raise ConfigError(
+            f"{where} recalls by scene ({embedder.embedder_id}), and the paper's memories "
+            "have no scene; import them into a store with a text embedder (a new folder "
+            "with --embedder text or hashing)"
+        )
+    if store is None:
+        store = FaissMemoryStore(embedder, args.dir)
+    for problem in paper.problems:
+        print(f"skipped {problem}", file=sys.stderr)
+    before = len(store)
+    with Progress(len(paper.experiences), label="experiences") as bar:
+        for start in range(0, len(paper.experiences), _IMPORT_BATCH):
+            batch = paper.experiences[start : start + _IMPORT_BATCH]
+            store.add(batch)
+            bar.advance(len(batch))
+    store.save()
+    note = " (new store)" if created else ""
+    collection = f" (collection {paper.collection})" if paper.collection else ""
+    print(
+        f"imported {len(paper.experiences)} of {paper.rows} rows of {paper.path}{collection} "
+        f"into {args.dir}{note}: {before} -> {len(store)} stored, embedder "
+        f"{store.embedder.embedder_id}"
+    )
+    if paper.disagreements:
+        print(
+            f"note: {paper.disagreements} row(s) stored an action other than their response's "
+            "decision; the response's decision was kept (each provenance note says so)"
+        )
     return 0
 
 
