@@ -41,7 +41,7 @@ from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.memory.base import Embedder
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.prompt import prompt_options
+from dilu.prompt import PromptStyle
 from dilu.safety import SafetyGuard
 from dilu.teacher import TeacherDriver
 from dilu.types import Completion, GenerationSettings, Message, Scene, StepRecord
@@ -111,7 +111,7 @@ def main(argv=None):
         "--description",
         choices=("full", "compact"),
         default="full",
-        help="scene description style (dilu.prompt.prompt_options)",
+        help="scene description style (dilu.prompt.PromptStyle)",
     )
     ap.add_argument(
         "--reasoning",
@@ -163,7 +163,7 @@ def main(argv=None):
         memory,
         few_shot=args.few_shot,
         sticky_margin=args.sticky_margin,
-        **prompt_options(args.description, shot_order=args.shot_order),
+        prompt=PromptStyle(description=args.description, shot_order=args.shot_order),
     )
     env = HighwayEnvironment(SETTING)
     print(

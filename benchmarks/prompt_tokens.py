@@ -21,7 +21,7 @@ from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS
 from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.memory.faiss_store import FaissMemoryStore
-from dilu.prompt import prompt_options
+from dilu.prompt import PromptStyle
 
 sys.path.insert(0, str(Path(__file__).parent))
 from model_choice import teacher_scenes  # noqa: E402
@@ -42,7 +42,9 @@ def main(argv: list[str] | None = None) -> int:
     llm = LlamaCppClient(n_threads=1)
     memory = FaissMemoryStore.open(args.memory)
     agents = {
-        style: DriverAgent(llm, memory, few_shot=args.few_shot, **prompt_options(style))
+        style: DriverAgent(
+            llm, memory, few_shot=args.few_shot, prompt=PromptStyle(description=style)
+        )
         for style in ("full", "compact")
     }
     counts: dict[str, list[list[int]]] = {style: [] for style in agents}

@@ -41,6 +41,7 @@ from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
+from dilu.build import build_agent
 from dilu.config import HighwaySetting
 from dilu.eval import AgentSpec, evaluate
 from dilu.eval.report import EpisodeRecord
@@ -74,7 +75,7 @@ class TracedTeacher:
         path = Path(self.attempts, f"{uuid.uuid4().hex}.json")
         path.with_suffix(".tmp").write_text(json.dumps(note))
         path.with_suffix(".tmp").replace(path)
-        return TEACHER.build()
+        return build_agent(TEACHER)
 
 
 def _free_port() -> int:

@@ -212,20 +212,24 @@ def test_redescribe_examples_words_stored_scenes_like_the_question():
     assert next(iter(mem)).scenario == "written long ago in another style"  # store untouched
 
 
-def test_compact_prompt_options_on_the_real_descriptor():
-    from dilu.describe.highway import HighwayDescriptor
-    from dilu.prompt import COMPACT_SYSTEM_PROMPT, prompt_options
+def test_compact_prompt_style_on_the_real_descriptor():
+    from pydantic import ValidationError
 
-    options = prompt_options("compact", intention="Get home.")
-    agent = DriverAgent(ScriptedLLM.always(1), **options)
+    from dilu.describe.highway import HighwayDescriptor
+    from dilu.prompt import COMPACT_SYSTEM_PROMPT, PromptStyle
+
+    style = PromptStyle(description="compact", intention="Get home.")
+    agent = DriverAgent(ScriptedLLM.always(1), prompt=style)
     assert isinstance(agent.descriptor, HighwayDescriptor) and agent.descriptor.style == "compact"
     assert agent.redescribe_examples and agent.intention == "Get home."
     d = agent.decide(TinyEnvironment().reset(0))
     assert d.prompt[0].content == COMPACT_SYSTEM_PROMPT
     assert d.prompt[-1].content.startswith("Road: ")
-    assert prompt_options()["redescribe_examples"] is False
-    with pytest.raises(ConfigError, match="description must be 'full', 'compact' or 'brief'"):
-        prompt_options("tiny")
+    assert DriverAgent(ScriptedLLM.always(1), prompt=PromptStyle()).redescribe_examples is False
+    with pytest.raises(ValidationError, match="'full', 'compact' or 'brief'"):
+        PromptStyle(description="tiny")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="not both"):
+        DriverAgent(ScriptedLLM.always(1), prompt=style, descriptor=HighwayDescriptor())
 
 
 class ScriptedRecalls(MemoryStore):

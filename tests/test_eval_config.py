@@ -7,16 +7,16 @@ from pathlib import Path
 import pytest
 
 from dilu.agent import DriverAgent
+from dilu.build import build_agent, build_llm
 from dilu.config import PROTOCOL_SEEDS, SETTINGS
 from dilu.errors import ConfigError
 from dilu.eval.config import (
     AgentSpec,
-    EmbeddedLLMSpec,
-    ScriptedLLMSpec,
     baseline_specs,
     load_config,
     parse_config,
 )
+from dilu.llm.specs import EmbeddedLLMSpec, ScriptedLLMSpec
 from dilu.policy import ConstantPolicy
 from dilu.types import Action, ExperienceKind
 
@@ -145,11 +145,11 @@ def test_rl_baseline_appears_only_with_its_model(tmp_path: Path) -> None:
 
 def test_agent_spec_builds_fresh_agents_and_pickles() -> None:
     idle = AgentSpec(name="idle", kind="idle")
-    one, two = idle(), idle.build()
+    one, two = build_agent(idle), build_agent(idle)
     assert isinstance(one, ConstantPolicy) and one is not two and one.action is Action.IDLE
     spec = AgentSpec(name="d", kind="dilu", llm=ScriptedLLMSpec(replies=["Final decision: 1"]))
     assert pickle.loads(pickle.dumps(spec)) == spec
-    agent = spec.build()
+    agent = build_agent(spec)
     assert agent.name == "d"
     assert isinstance(agent, DriverAgent) and agent.memory is None  # no memory: zero-shot
 
@@ -193,19 +193,19 @@ def test_memory_kinds_parse() -> None:
 
 def test_fast_path_and_safety_reach_the_agent() -> None:
     plain = AgentSpec(name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]))
-    agent = plain.build()
+    agent = build_agent(plain)
     assert isinstance(agent, DriverAgent)
     assert agent.fast_path is None and agent.safety is None
 
     spec = plain.model_copy(update={"fast_path": True, "safety": True})
-    agent = spec.build()
+    agent = build_agent(spec)
     assert isinstance(agent, DriverAgent)
     assert agent.fast_path is not None and agent.fast_path.min_score == 0.97
     assert agent.safety is not None and not agent.safety.strict
     assert spec.info().fingerprint != plain.info().fingerprint
 
     strict = plain.model_copy(update={"safety": "strict"})
-    agent = strict.build()
+    agent = build_agent(strict)
     assert isinstance(agent, DriverAgent)
     assert agent.safety is not None and agent.safety.strict
     assert strict.info().fingerprint not in (spec.info().fingerprint, plain.info().fingerprint)
@@ -225,7 +225,7 @@ def test_fast_path_and_safety_reach_the_agent() -> None:
             ],
         }
     ).agents[0]
-    fast = tuned.build()
+    fast = build_agent(tuned)
     assert isinstance(fast, DriverAgent) and fast.fast_path is not None
     assert (fast.fast_path.min_score, fast.fast_path.min_agree) == (0.99, 3)
     assert pickle.loads(pickle.dumps(tuned)) == tuned
@@ -247,7 +247,7 @@ def test_options_left_off_keep_old_fingerprints() -> None:
 def test_sticky_margin_reaches_the_agent_and_its_fingerprint() -> None:
     spec = AgentSpec(name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]))
     sticky = spec.model_copy(update={"sticky_margin": 0.05})
-    agent = sticky.build()
+    agent = build_agent(sticky)
     assert isinstance(agent, DriverAgent) and agent.sticky_margin == 0.05
     assert sticky.info().fingerprint != spec.info().fingerprint
     with pytest.raises(ValueError, match="sticky_margin"):
@@ -281,7 +281,7 @@ def test_compact_description_reaches_the_agent() -> None:
         description="compact",
         risk_facts=True,
     )
-    agent = spec.build()
+    agent = build_agent(spec)
     assert isinstance(agent, DriverAgent) and agent.redescribe_examples
     assert agent.descriptor.style == "compact" and agent.descriptor.risk_facts  # type: ignore[attr-defined]
     plain = spec.model_copy(update={"description": "full"})
@@ -306,8 +306,8 @@ def test_embedded_spec_passes_its_options_to_the_client(monkeypatch: pytest.Monk
             seen.update(kwargs, model=model)
 
     monkeypatch.setattr(llama_cpp, "LlamaCppClient", Recorder)
-    EmbeddedLLMSpec(n_threads=1, flash_attn=True, prompt_cache_mib=64).build()
+    build_llm(EmbeddedLLMSpec(n_threads=1, flash_attn=True, prompt_cache_mib=64))
     assert seen["flash_attn"] is True and seen["prompt_cache_mib"] == 64
     seen.clear()
-    EmbeddedLLMSpec(n_threads=1).build()
+    build_llm(EmbeddedLLMSpec(n_threads=1))
     assert "flash_attn" not in seen and "prompt_cache_mib" not in seen

@@ -5,6 +5,7 @@ from pathlib import Path
 import pytest
 
 from dilu.agent import DriverAgent
+from dilu.build import build_agent
 from dilu.errors import ConfigError
 from dilu.eval import AgentSpec, ScriptedLLMSpec, memory_subset
 from dilu.memory.faiss_store import FaissMemoryStore
@@ -70,15 +71,17 @@ def test_dilu_spec_builds_an_agent_with_the_subset(store_dir: Path) -> None:
         shots=2,
         llm=ScriptedLLMSpec(replies=["Final decision: 1"]),
     )
-    agent = spec.build()
+    agent = build_agent(spec)
     assert isinstance(agent, DriverAgent) and agent.memory is not None
     assert len(agent.memory) == 5
     assert agent.few_shot == 2
-    zero = AgentSpec(
-        name="z",
-        kind="dilu",
-        memory=str(store_dir),
-        memory_size=0,
-        llm=ScriptedLLMSpec(replies=["Final decision: 1"]),
-    ).build()
+    zero = build_agent(
+        AgentSpec(
+            name="z",
+            kind="dilu",
+            memory=str(store_dir),
+            memory_size=0,
+            llm=ScriptedLLMSpec(replies=["Final decision: 1"]),
+        )
+    )
     assert isinstance(zero, DriverAgent) and zero.memory is None

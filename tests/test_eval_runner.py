@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 
 from dilu._io import read_lines
+from dilu.build import build_runner
 from dilu.config import HighwaySetting
 from dilu.envs.base import Environment
 from dilu.errors import ConfigError, MissingDependencyError
@@ -310,10 +311,10 @@ def test_process_runner_options() -> None:
     with pytest.raises(ConfigError, match="start_method 'teleport'"):
         ProcessRunner(2, start_method="teleport")
     spec = RunnerSpec(kind="process", workers=3, threads=2, start_method="fork")
-    runner = spec.runner()
+    runner = build_runner(spec)
     assert isinstance(runner, ProcessRunner)
     assert (runner.workers, runner.threads, runner.start_method) == (3, 2, "fork")
-    assert isinstance(RunnerSpec(kind="thread", workers=4).runner(), ThreadRunner)
+    assert isinstance(build_runner(RunnerSpec(kind="thread", workers=4)), ThreadRunner)
 
 
 def test_forked_processes_with_threads_match_sequential() -> None:

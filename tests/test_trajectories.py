@@ -493,7 +493,7 @@ def test_markings_for_the_wrong_direction_are_reported(recording_dir: Path) -> N
 
 
 def _parser() -> argparse.ArgumentParser:
-    from dilu.trajectories.cli import add_import_trajectories_parser
+    from dilu.cli.import_trajectories import add_import_trajectories_parser
 
     parser = argparse.ArgumentParser(prog="dilu memory")
     sub = parser.add_subparsers(dest="command", required=True)

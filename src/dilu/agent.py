@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from dilu.config import DEFAULT_INTENTION
 from dilu.decode import ActionDecoder, FinalLineDecoder
 from dilu.describe.base import Descriptor
 from dilu.episode import StepCallback, run_episode
@@ -18,7 +17,7 @@ from dilu.fast_path import FastPath
 from dilu.llm.base import LLMClient
 from dilu.memory.base import MemoryStore
 from dilu.policy import Policy
-from dilu.prompt import PromptBuilder
+from dilu.prompt import PromptBuilder, PromptStyle
 from dilu.safety import SafetyGuard
 from dilu.types import (
     Completion,
@@ -52,11 +51,16 @@ class DriverAgent(Policy):
     Args:
         llm: the chat model that reasons.
         memory: the experience store to recall from; ``None`` drives zero-shot.
-        descriptor: scene-to-text; defaults to `HighwayDescriptor`.
+        descriptor: scene-to-text; defaults to the `HighwayDescriptor` that ``prompt``
+            describes.
         decoder: text-to-action; defaults to `FinalLineDecoder` (one re-ask, then slow down).
         few_shot: how many experiences to recall into each prompt.
-        intention: the driving intention stated in every question.
-        prompt_builder: the prompt layout; defaults to `PromptBuilder(intention=intention)`.
+        prompt: how the questions read (description style, risk facts, intention, shot
+            order); `PromptStyle()` when ``None``. It makes the descriptor, the prompt
+            builder and ``redescribe_examples``, so it goes without ``descriptor`` and
+            ``prompt_builder``.
+        prompt_builder: the prompt layout; defaults to the `PromptBuilder` that ``prompt``
+            describes.
         generation: generation settings of the reasoning call.
         min_recall_score: ignore recalled experiences scoring below this.
         fast_path: act directly on close, agreeing experiences without asking the LLM;
@@ -75,7 +79,8 @@ class DriverAgent(Policy):
             as ``descriptor`` words it now, instead of the text stored with it, so
             the examples and the question read alike (for example when the
             descriptor is compact and the memory was written in full sentences).
-            The stored reasoning and decision are shown unchanged. Off by default.
+            The stored reasoning and decision are shown unchanged. ``None`` (default):
+            on for the compact and brief prompt styles, off for full.
         max_llm_failures: stop, raising `LLMUnavailableError`, once this many decisions
             in a row (across episodes) have failed with the same kind of `LLMError`; an
             `LLMAuthError` stops at once. A decision whose LLM call fails takes the
@@ -85,7 +90,8 @@ class DriverAgent(Policy):
         name: recorded with results; defaults to ``dilu-<model>-<k>shot``.
 
     Raises:
-        ConfigError: an argument is out of range, or ``llm`` is not an `LLMClient`.
+        ConfigError: an argument is out of range, ``llm`` is not an `LLMClient`, or
+            ``prompt`` comes with a ``descriptor`` or ``prompt_builder``.
     """
 
     def __init__(
@@ -96,14 +102,14 @@ class DriverAgent(Policy):
         descriptor: Descriptor | None = None,
         decoder: ActionDecoder | None = None,
         few_shot: int = 3,
-        intention: str = DEFAULT_INTENTION,
+        prompt: PromptStyle | None = None,
         prompt_builder: PromptBuilder | None = None,
         generation: GenerationSettings | None = None,
         min_recall_score: float | None = None,
         fast_path: FastPath | bool | None = None,
         safety: SafetyGuard | bool | None = None,
         sticky_margin: float | None = None,
-        redescribe_examples: bool = False,
+        redescribe_examples: bool | None = None,
         max_llm_failures: int | None = 3,
         name: str | None = None,
     ) -> None:
@@ -124,24 +130,38 @@ class DriverAgent(Policy):
                 f"max_llm_failures must be at least 1, got {max_llm_failures}; "
                 "None never stops on LLM failures"
             )
+        if prompt is not None and (descriptor is not None or prompt_builder is not None):
+            raise ConfigError(
+                "prompt=PromptStyle(...) makes the descriptor and the prompt builder; pass "
+                "either prompt or descriptor/prompt_builder, not both"
+            )
+        style = prompt if prompt is not None else PromptStyle()
         if descriptor is None:
             from dilu.describe.highway import HighwayDescriptor
 
-            descriptor = HighwayDescriptor()
+            descriptor = HighwayDescriptor(risk_facts=style.risk_facts, style=style.description)
         self.llm = llm
         self.memory = memory
         self.descriptor = descriptor
         self.decoder = decoder if decoder is not None else FinalLineDecoder()
         self.few_shot = few_shot
         self.prompt_builder = (
-            prompt_builder if prompt_builder is not None else PromptBuilder(intention=intention)
+            prompt_builder
+            if prompt_builder is not None
+            else PromptBuilder(
+                system_prompt=style.system_prompt,
+                intention=style.intention,
+                shot_order=style.shot_order,
+            )
         )
         self.generation = generation
         self.min_recall_score = min_recall_score
         self.fast_path = FastPath() if fast_path is True else (fast_path or None)
         self.safety = SafetyGuard() if safety is True else (safety or None)
         self.sticky_margin = sticky_margin
-        self.redescribe_examples = redescribe_examples
+        self.redescribe_examples = (
+            style.redescribes_examples if redescribe_examples is None else redescribe_examples
+        )
         self.max_llm_failures = max_llm_failures
         self._shown: frozenset[str] = frozenset()
         self._failure_kind: type[LLMError] | None = None

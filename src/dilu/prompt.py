@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import threading
 from collections.abc import Sequence
-from typing import Any, Literal
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict
 
 from dilu.config import DEFAULT_INTENTION
 from dilu.decode import DECISION_PREFIX
+from dilu.describe.highway import DescriptionStyle
 from dilu.errors import ConfigError
 from dilu.types import Experience, Message, ScenarioText
 
@@ -19,9 +22,10 @@ __all__ = [
     "BRIEF_SYSTEM_PROMPT",
     "COMPACT_SYSTEM_PROMPT",
     "DEFAULT_SYSTEM_PROMPT",
+    "SYSTEM_PROMPTS",
     "PromptBuilder",
+    "PromptStyle",
     "ShotOrder",
-    "prompt_options",
     "reuse_order",
 ]
 
@@ -66,6 +70,50 @@ You drive the ego car on a highway. Gaps are bumper to bumper, speeds relative t
 TTC is time to collision. Judge each option, choose, and end with "{DECISION_PREFIX} <id>"."""
 """The system text for questions written by ``HighwayDescriptor(style="brief")``, the
 prompt a distilled model (`dilu.distill`) is trained and driven with."""
+
+
+SYSTEM_PROMPTS: dict[DescriptionStyle, str] = {
+    "full": DEFAULT_SYSTEM_PROMPT,
+    "compact": COMPACT_SYSTEM_PROMPT,
+    "brief": BRIEF_SYSTEM_PROMPT,
+}
+"""The system text that goes with each description style."""
+
+
+class PromptStyle(BaseModel):
+    """How a driver's questions read: the description style, its facts, the intention, the layout.
+
+    `DriverAgent(prompt=PromptStyle(...))` makes its descriptor and prompt from it.
+    ``"full"`` is the default descriptor and prompt. ``"compact"`` pairs
+    ``HighwayDescriptor(style="compact")`` with `COMPACT_SYSTEM_PROMPT` and re-describes
+    recalled experiences compactly, so every question in the prompt has the same short
+    form. ``"brief"`` does the same with the brief style and `BRIEF_SYSTEM_PROMPT`: the
+    prompt distilled models are trained on. ``dilu drive --compact`` and the evaluation
+    config's ``description`` option choose it.
+
+    Attributes:
+        description: ``"full"``, ``"compact"`` or ``"brief"`` (`HighwayDescriptor` ``style``).
+        risk_facts: add gaps, closing speeds and time to collision to the description.
+        intention: the driving intention stated in every question.
+        shot_order: how recalled experiences are laid out (`PromptBuilder`).
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    description: DescriptionStyle = "full"
+    risk_facts: bool = False
+    intention: str = DEFAULT_INTENTION
+    shot_order: ShotOrder = "stable"
+
+    @property
+    def system_prompt(self) -> str:
+        """The system text for this description style."""
+        return SYSTEM_PROMPTS[self.description]
+
+    @property
+    def redescribes_examples(self) -> bool:
+        """Whether recalled experiences are shown as this style words their scenes."""
+        return self.description != "full"
 
 
 class PromptBuilder:
@@ -174,43 +222,3 @@ def reuse_order(ids: Sequence[str], layouts: Sequence[tuple[str, ...]]) -> tuple
         if n > len(lead):
             lead = layout[:n]
     return lead + tuple(i for i in ids if i not in lead)
-
-
-def prompt_options(
-    description: str = "full",
-    *,
-    risk_facts: bool = False,
-    intention: str = DEFAULT_INTENTION,
-    shot_order: ShotOrder = "stable",
-) -> dict[str, Any]:
-    """`DriverAgent` keyword arguments for a highway description style.
-
-    ``"full"`` is the default descriptor and prompt. ``"compact"`` pairs
-    ``HighwayDescriptor(style="compact")`` with `COMPACT_SYSTEM_PROMPT` and
-    re-describes recalled experiences compactly, so every question in the prompt
-    has the same short form. ``"brief"`` does the same with the brief style and
-    `BRIEF_SYSTEM_PROMPT`: the prompt distilled models are trained on.
-    ``dilu drive --description`` and the evaluation config's ``description``
-    option use this. ``shot_order`` is `PromptBuilder`'s.
-
-    Raises:
-        ConfigError: ``description`` is not ``"full"``, ``"compact"`` or ``"brief"``.
-    """
-    from dilu.describe.highway import HighwayDescriptor
-
-    systems = {
-        "full": DEFAULT_SYSTEM_PROMPT,
-        "compact": COMPACT_SYSTEM_PROMPT,
-        "brief": BRIEF_SYSTEM_PROMPT,
-    }
-    if description not in systems:
-        raise ConfigError(f"description must be 'full', 'compact' or 'brief', got {description!r}")
-    return {
-        "descriptor": HighwayDescriptor(risk_facts=risk_facts, style=description),  # type: ignore[arg-type]
-        "prompt_builder": PromptBuilder(
-            system_prompt=systems[description],
-            intention=intention,
-            shot_order=shot_order,
-        ),
-        "redescribe_examples": description != "full",
-    }

@@ -11,7 +11,7 @@ from dilu.distill import expert_samples, memory_samples, read_samples, write_dat
 from dilu.envs.highway import HighwayEnvironment
 from dilu.errors import ConfigError
 from dilu.memory import load_seed_experiences
-from dilu.prompt import prompt_options
+from dilu.prompt import PromptStyle
 from dilu.teacher import TeacherDriver
 from dilu.testing import ScriptedLLM
 
@@ -21,7 +21,7 @@ def _agent(llm=None):
         llm or ScriptedLLM(["Final decision: 1"]),
         None,
         few_shot=0,
-        **prompt_options("brief", risk_facts=True),
+        prompt=PromptStyle(description="brief", risk_facts=True),
     )
 
 

@@ -12,7 +12,7 @@ import pytest
 from dilu.agent import DriverAgent
 from dilu.distill import TrainingConfig, expert_samples, train, write_dataset
 from dilu.envs.highway import HighwayEnvironment
-from dilu.prompt import prompt_options
+from dilu.prompt import PromptStyle
 from dilu.teacher import TeacherDriver
 from dilu.testing import ScriptedLLM
 from dilu.types import DecodeStatus
@@ -25,7 +25,7 @@ SRC = str(Path(__file__).resolve().parents[2] / "src")
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     agent = DriverAgent(
-        ScriptedLLM([]), None, few_shot=0, **prompt_options("brief", risk_facts=True)
+        ScriptedLLM([]), None, few_shot=0, prompt=PromptStyle(description="brief", risk_facts=True)
     )
     with HighwayEnvironment("lane-4-density-2") as env:
         samples = list(
@@ -146,7 +146,9 @@ def test_exported_adapter_loads_in_llama_cpp_and_drives(tmp_path, dataset, tiny_
     assert (tmp_path / "tiny-driver.json").is_file() and record.recipe["config"]["lora_rank"] == 4
     llm = LlamaCppClient(tiny_base, lora=out, n_threads=1, max_tokens=8)
     assert llm.model_name == "tiny+tiny-driver"
-    agent = DriverAgent(llm, None, few_shot=0, **prompt_options("brief", risk_facts=True))
+    agent = DriverAgent(
+        llm, None, few_shot=0, prompt=PromptStyle(description="brief", risk_facts=True)
+    )
     with HighwayEnvironment("lane-4-density-2") as env:
         scene = env.reset(3102)
         decision = agent.decide(scene)

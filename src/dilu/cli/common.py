@@ -1,4 +1,8 @@
-"""Arguments and builders shared by the sub-commands: which LLM, which memory, which setting."""
+"""Arguments shared by the sub-commands, and their parsing into specs: which LLM, memory, setting.
+
+The commands build nothing themselves: they parse flags into the specs `dilu.build`
+turns into objects, the same specs an evaluation config becomes.
+"""
 
 from __future__ import annotations
 
@@ -6,27 +10,33 @@ import argparse
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from pydantic import ValidationError
 
 from dilu.config import SETTINGS, HighwaySetting, resolve_setting
 from dilu.errors import ConfigError
-from dilu.llm.base import LLMClient
 from dilu.llm.models import DEFAULT_MODEL, PACKAGED_MODELS
-from dilu.memory.base import MemoryStore
+
+if TYPE_CHECKING:
+    from dilu.fast_path import FastPath
+    from dilu.llm.specs import LLMSpec
+    from dilu.specs import GuardSpec, MemorySpec
+    from dilu.teacher import ReasoningStyle
 
 __all__ = [
     "add_fast_safe_arguments",
     "add_llm_arguments",
     "add_memory_arguments",
     "add_setting_arguments",
-    "build_fast_path",
-    "build_guard",
-    "build_llm",
-    "build_memory",
-    "build_setting",
+    "fast_path_of",
+    "guard_spec_of",
     "llm_description",
     "llm_failure_limit",
-    "styled_teacher",
+    "llm_spec_of",
+    "memory_spec_of",
+    "reasoning_style_of",
+    "setting_of",
     "write_json",
 ]
 
@@ -46,8 +56,8 @@ def add_setting_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def build_setting(args: argparse.Namespace) -> HighwaySetting:
-    """The setting the arguments name."""
+def setting_of(args: argparse.Namespace) -> HighwaySetting:
+    """The setting ``--setting`` and ``--env-id`` name."""
     setting = resolve_setting(args.setting)
     if args.env_id:
         setting = setting.with_env(args.env_id)
@@ -119,52 +129,77 @@ def llm_failure_limit(args: argparse.Namespace) -> int | None:
     return args.max_llm_failures or None
 
 
-def build_llm(args: argparse.Namespace) -> LLMClient:
-    """The LLM client the arguments describe."""
-    if args.llm == "openai":
-        from dilu.llm.openai_compat import OpenAICompatibleClient
+def llm_spec_of(args: argparse.Namespace, *, n_threads: int | None = None) -> LLMSpec:
+    """The LLM spec the LLM options describe.
 
-        if not args.model:
-            raise ConfigError("--llm openai needs --model NAME (the model name on the server)")
-        kwargs: dict[str, Any] = {
-            "api_key_env": args.api_key_env,
-            "temperature": args.temperature,
-            "timeout": args.timeout,
-            "max_retries": args.max_retries,
-            "choice_mode": args.choice_mode,
-        }
-        if args.max_tokens is not None:
-            kwargs["max_tokens"] = args.max_tokens
-        return OpenAICompatibleClient(args.base_url, args.model, **kwargs)
-    from dilu.llm.llama_cpp import LlamaCppClient
+    Args:
+        args: the parsed options.
+        n_threads: the embedded model's CPU threads (``dilu learn --llm-threads``).
 
-    kwargs = {"temperature": args.temperature}
-    if args.max_tokens is not None:
-        kwargs["max_tokens"] = args.max_tokens
-    return LlamaCppClient(args.model_path, **kwargs)
+    Raises:
+        ConfigError: ``--llm openai`` has no ``--model``, or a value is out of range.
+    """
+    from dilu.llm.specs import EmbeddedLLMSpec, OpenAILLMSpec
+
+    if args.llm == "openai" and not args.model:
+        raise ConfigError("--llm openai needs --model NAME (the model name on the server)")
+    try:
+        if args.llm == "openai":
+            return OpenAILLMSpec(
+                base_url=args.base_url,
+                model=args.model,
+                api_key_env=args.api_key_env,
+                temperature=args.temperature,
+                max_tokens=args.max_tokens,
+                timeout=args.timeout,
+                max_retries=args.max_retries,
+                choice_mode=args.choice_mode,
+            )
+        return EmbeddedLLMSpec(
+            model_path=args.model_path,
+            temperature=args.temperature,
+            max_tokens=args.max_tokens,
+            n_threads=n_threads,
+        )
+    except ValidationError as exc:
+        raise ConfigError(f"bad LLM option: {_problems(exc)}") from None
 
 
-def llm_description(args: argparse.Namespace) -> dict[str, Any]:
-    """The LLM options as recorded in a run's configuration: never the key itself."""
-    if args.llm == "openai":
+def _problems(exc: ValidationError) -> str:
+    """A validation error in one line: each field, what is wrong, what was given."""
+    lines = []
+    for e in exc.errors():
+        field = ".".join(str(part) for part in e["loc"])
+        if e["type"] == "value_error":  # our own validators: the message says it all
+            lines.append(str(e["msg"]).removeprefix("Value error, "))
+        else:
+            lines.append(f"{field}: {e['msg'][:1].lower()}{e['msg'][1:]}, got {e['input']!r}")
+    return "; ".join(lines)
+
+
+def llm_description(spec: LLMSpec) -> dict[str, Any]:
+    """The LLM as recorded in a run's configuration: never the key itself."""
+    if spec.kind == "openai":
         return {
             "backend": "openai",
-            "base_url": args.base_url,
-            "model": args.model,
-            "api_key_env": args.api_key_env,
-            "api_key_set": bool(os.environ.get(args.api_key_env or "")),
-            "temperature": args.temperature,
-            "max_tokens": args.max_tokens,
-            "timeout": args.timeout,
-            "max_retries": args.max_retries,
-            "choice_mode": args.choice_mode,
+            "base_url": spec.base_url,
+            "model": spec.model,
+            "api_key_env": spec.api_key_env,
+            "api_key_set": bool(os.environ.get(spec.api_key_env or "")),
+            "temperature": spec.temperature,
+            "max_tokens": spec.max_tokens,
+            "timeout": spec.timeout,
+            "max_retries": spec.max_retries,
+            "choice_mode": spec.choice_mode,
         }
-    return {
-        "backend": "embedded",
-        "model_path": args.model_path,
-        "temperature": args.temperature,
-        "max_tokens": args.max_tokens,
-    }
+    if spec.kind == "embedded":
+        return {
+            "backend": "embedded",
+            "model_path": spec.model_path,
+            "temperature": spec.temperature,
+            "max_tokens": spec.max_tokens,
+        }
+    return {"backend": spec.kind, **spec.model_dump(exclude={"kind"})}
 
 
 def add_memory_arguments(parser: argparse.ArgumentParser) -> None:
@@ -179,23 +214,23 @@ def add_memory_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--few-shot", type=int, default=3, help="experiences recalled per decision")
 
 
-def build_memory(args: argparse.Namespace) -> MemoryStore | None:
-    """The memory store the arguments name, or ``None`` for zero-shot."""
+def memory_spec_of(args: argparse.Namespace) -> MemorySpec | None:
+    """The memory ``--memory`` and ``--few-shot`` name (the store itself), ``None`` for zero-shot.
+
+    Raises:
+        ConfigError: the memory folder does not exist.
+    """
+    from dilu.specs import SEED_MEMORY, MemorySpec
+
     if args.memory == "none" or args.few_shot == 0:
         return None
-    from dilu.memory import FaissMemoryStore, load_seed_experiences
-
-    if args.memory == "seed":
-        store = FaissMemoryStore()
-        store.add(load_seed_experiences())
-        return store
     path = Path(args.memory)
-    if not path.exists():
+    if args.memory != SEED_MEMORY and not path.exists():
         raise ConfigError(
             f"memory directory {path} does not exist; create one with 'dilu memory init {path}' "
             "or pass --memory seed"
         )
-    return FaissMemoryStore.open(path)
+    return MemorySpec(source=args.memory, mode="open")
 
 
 def add_fast_safe_arguments(
@@ -235,8 +270,8 @@ def add_fast_safe_arguments(
     )
 
 
-def build_fast_path(args: argparse.Namespace) -> Any:
-    """The `FastPath` the arguments ask for, or ``None``.
+def fast_path_of(args: argparse.Namespace) -> FastPath | None:
+    """The `FastPath` rule the fast-path options ask for, or ``None``.
 
     Raises:
         ConfigError: the rule's values are out of range.
@@ -244,8 +279,6 @@ def build_fast_path(args: argparse.Namespace) -> Any:
     score, agree = args.fast_path_score, args.fast_path_agree
     if not (args.fast_path or score is not None or agree is not None):
         return None
-    from pydantic import ValidationError
-
     from dilu.fast_path import FastPath
 
     rule = {k: v for k, v in (("min_score", score), ("min_agree", agree)) if v is not None}
@@ -260,21 +293,18 @@ def build_fast_path(args: argparse.Namespace) -> Any:
         raise ConfigError(f"bad fast-path rule: {problems}") from None
 
 
-def styled_teacher(args: argparse.Namespace) -> Any:
-    """A `TeacherDriver` that writes in the run's reasoning style (compact with --compact)."""
-    from dilu.teacher import ReasoningStyle, TeacherDriver
-
-    style: ReasoningStyle = "compact" if args.description == "compact" else "full"
-    return TeacherDriver(reasoning=style)
+def reasoning_style_of(args: argparse.Namespace) -> ReasoningStyle:
+    """The teacher's reasoning style for the run's description (compact with ``--compact``)."""
+    return "compact" if args.description == "compact" else "full"
 
 
-def build_guard(args: argparse.Namespace) -> Any:
+def guard_spec_of(args: argparse.Namespace) -> GuardSpec | None:
     """The safety guard ``--safety`` asks for, its reasons in the run's reasoning style."""
     if args.safety is None:
         return None
-    from dilu.safety import SafetyGuard
+    from dilu.specs import GuardSpec
 
-    return SafetyGuard(styled_teacher(args), strict=args.safety == "strict")
+    return GuardSpec(strict=args.safety == "strict", reasoning=reasoning_style_of(args))
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -137,7 +137,7 @@ def _dataset(args: argparse.Namespace) -> int:
     from dilu.memory.faiss_store import FaissMemoryStore
     from dilu.policy import Policy
     from dilu.progress import Progress
-    from dilu.prompt import prompt_options
+    from dilu.prompt import PromptStyle
     from dilu.teacher import TeacherDriver
 
     if args.seeds is None and not args.memory:
@@ -157,7 +157,7 @@ def _dataset(args: argparse.Namespace) -> int:
         LlamaCppClient(args.base, preload=False),
         recall,
         few_shot=args.few_shot,
-        **prompt_options(args.description, risk_facts=args.description == "brief"),
+        prompt=PromptStyle(description=args.description, risk_facts=args.description == "brief"),
     )
     explainer = TeacherDriver(reasoning=args.answer)
     settings = args.setting or ["lane-4-density-2"]

@@ -18,13 +18,13 @@ from dilu.cli.common import (
     add_llm_arguments,
     add_memory_arguments,
     add_setting_arguments,
-    build_fast_path,
-    build_guard,
-    build_llm,
-    build_memory,
-    build_setting,
+    fast_path_of,
+    guard_spec_of,
     llm_description,
     llm_failure_limit,
+    llm_spec_of,
+    memory_spec_of,
+    setting_of,
     write_json,
 )
 from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS
@@ -90,44 +90,39 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dilu drive``."""
-    from dilu.agent import DriverAgent
+    from dilu.build import build_driver
     from dilu.envs.highway import HighwayEnvironment
-    from dilu.prompt import prompt_options
+    from dilu.prompt import PromptStyle
+    from dilu.specs import DriverSpec
 
     # Everything that can be refused is refused before the output folder exists.
     _check_arguments(args)
-    setting = build_setting(args)
+    setting = setting_of(args)
     failure_limit = llm_failure_limit(args)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
     out = Path(args.out) if args.out else Path("runs") / f"drive-{stamp}"
     _check_out(out)
-    fast_path = build_fast_path(args)
-    memory = build_memory(args)
-    if fast_path is not None and memory is None:
+    fast_path = fast_path_of(args)
+    memory_spec = memory_spec_of(args)
+    if fast_path is not None and memory_spec is None:
         raise ConfigError(
             "--fast-path acts on recalled experiences, so it needs a memory: leave out "
             "--memory none and --few-shot 0"
         )
-    guard = build_guard(args)
-    llm = build_llm(args)
-    try:
-        agent = DriverAgent(
-            llm,
-            memory,
-            few_shot=args.few_shot,
-            fast_path=fast_path,
-            safety=guard,
-            sticky_margin=args.sticky_margin,
-            max_llm_failures=failure_limit,
-            **prompt_options(
-                args.description,
-                risk_facts=args.risk_facts,
-                intention=args.intention,
-            ),
-        )
-    except BaseException:
-        llm.close()
-        raise
+    spec = DriverSpec(
+        llm=llm_spec_of(args),
+        memory=memory_spec,
+        few_shot=args.few_shot,
+        prompt=PromptStyle(
+            description=args.description, risk_facts=args.risk_facts, intention=args.intention
+        ),
+        fast_path=fast_path,
+        safety=guard_spec_of(args),
+        sticky_margin=args.sticky_margin,
+        max_llm_failures=failure_limit,
+    )
+    agent = build_driver(spec)
+    memory, llm = agent.memory, agent.llm
     out.mkdir(parents=True, exist_ok=True)
     config: dict[str, Any] = {
         "command": "drive",
@@ -146,7 +141,7 @@ def run(args: argparse.Namespace) -> int:
         "safety": args.safety,
         "sticky_margin": args.sticky_margin,
         "max_llm_failures": failure_limit,
-        "llm": llm_description(args),
+        "llm": llm_description(spec.llm),
         "python": platform.python_version(),
         "versions": package_versions(),
     }

@@ -12,12 +12,12 @@ from dilu.cli.common import (
     add_fast_safe_arguments,
     add_llm_arguments,
     add_setting_arguments,
-    build_guard,
-    build_llm,
-    build_setting,
+    guard_spec_of,
     llm_description,
     llm_failure_limit,
-    styled_teacher,
+    llm_spec_of,
+    reasoning_style_of,
+    setting_of,
     write_json,
 )
 from dilu.config import PROTOCOL_SEEDS
@@ -210,7 +210,8 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     if args.reflector == "teacher":
         from dilu.reflect.teacher_reflector import TeacherReflector
 
-        return TeacherReflector(styled_teacher(args), lookback=args.lookback)
+        teacher = TeacherDriver(reasoning=reasoning_style_of(args))
+        return TeacherReflector(teacher, lookback=args.lookback)
     from dilu.reflect.llm import LLMReflector
 
     return LLMReflector(
@@ -222,12 +223,14 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
 
 def run(args: argparse.Namespace) -> int:
     """Run ``dilu learn``."""
-    from dilu.agent import DriverAgent
+    from dilu.build import build_driver
     from dilu.envs.highway import HighwayEnvironment
     from dilu.eval.plots import plot_learning
     from dilu.learning import Learner, LearningEpisode, SuccessSampler, read_learning_log
+    from dilu.memory.faiss_store import FaissMemoryStore
     from dilu.progress import Progress
-    from dilu.prompt import prompt_options
+    from dilu.prompt import PromptStyle
+    from dilu.specs import DriverSpec, MemorySpec
 
     if args.max_steps is not None and args.max_steps < 1:
         raise ConfigError(f"--max-steps must be at least 1, got {args.max_steps}")
@@ -245,7 +248,7 @@ def run(args: argparse.Namespace) -> int:
     if args.mode == "live" and args.staged_out:
         raise ConfigError("--staged-out is only used with --mode staged")
     seeds = seeds_of(args)
-    setting = build_setting(args)
+    setting = setting_of(args)
     failure_limit = llm_failure_limit(args)
     out = Path(args.out)
     stores = {
@@ -261,17 +264,21 @@ def run(args: argparse.Namespace) -> int:
             max_per_episode=args.success_max,
         )
 
-    llm = _build_llm(args)
-    memory = open_or_create_store(Path(args.memory), args.embedder)
-    staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
-    agent = DriverAgent(
-        llm,
-        memory,
+    spec = DriverSpec(
+        llm=llm_spec_of(args, n_threads=_llm_threads(args)),
+        # Resolved, so a folder named like the seed memory is still that folder.
+        memory=MemorySpec(source=str(Path(args.memory).resolve()), mode="open"),
         few_shot=args.few_shot,
-        safety=build_guard(args),
+        prompt=PromptStyle(description=args.description),
+        safety=guard_spec_of(args),
         max_llm_failures=failure_limit,
-        **prompt_options(args.description),
     )
+    open_or_create_store(Path(args.memory), args.embedder).close()
+    agent = build_driver(spec)
+    llm, memory = agent.llm, agent.memory
+    # build_driver opened the store itself: a FaissMemoryStore.
+    assert isinstance(memory, FaissMemoryStore)
+    staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
     learner = Learner(
         staged if staged is not None else memory,
         build_reflector(args, llm),
@@ -294,7 +301,7 @@ def run(args: argparse.Namespace) -> int:
         "safety": args.safety,
         "success": sampler.model_dump() if sampler is not None else None,
         "agent": agent.name,
-        "llm": {**llm_description(args), "threads": args.llm_threads},
+        "llm": {**llm_description(spec.llm), "threads": args.llm_threads},
         "max_llm_failures": failure_limit,
     }
     out.mkdir(parents=True, exist_ok=True)
@@ -377,21 +384,17 @@ def run(args: argparse.Namespace) -> int:
     return 1 if any(e.outcome.value == "error" for e in report.episodes) else 0
 
 
-def _build_llm(args: argparse.Namespace) -> LLMClient:
+def _llm_threads(args: argparse.Namespace) -> int | None:
+    """``--llm-threads``, checked: at least 1, and for the embedded model only."""
     if args.llm_threads is None:
-        return build_llm(args)
+        return None
     if args.llm_threads < 1:
         raise ConfigError(f"--llm-threads must be at least 1, got {args.llm_threads}")
     if args.llm != "embedded":
         raise ConfigError(
             "--llm-threads sets the embedded model's threads; drop it with --llm openai"
         )
-    from dilu.llm.llama_cpp import LlamaCppClient
-
-    kwargs: dict[str, Any] = {"temperature": args.temperature, "n_threads": args.llm_threads}
-    if args.max_tokens:
-        kwargs["max_tokens"] = args.max_tokens
-    return LlamaCppClient(args.model_path, **kwargs)
+    return int(args.llm_threads)
 
 
 def _check_same_stores(out: Path, stores: dict[str, str | None]) -> None:

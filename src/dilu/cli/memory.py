@@ -32,7 +32,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "'dilu learn' or FaissMemoryStore.save).",
     )
     actions = p.add_subparsers(dest="memory_command", metavar="ACTION", required=True)
-    from dilu.trajectories.cli import add_import_trajectories_parser
+    from dilu.cli.import_trajectories import add_import_trajectories_parser
 
     add_import_trajectories_parser(actions)
 

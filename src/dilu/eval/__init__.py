@@ -11,11 +11,8 @@ from __future__ import annotations
 from dilu.eval.baselines import idle_agent, rl_agent, teacher_agent
 from dilu.eval.config import (
     AgentSpec,
-    EmbeddedLLMSpec,
     ExperimentConfig,
-    OpenAILLMSpec,
     RunnerSpec,
-    ScriptedLLMSpec,
     VideoSpec,
     baseline_specs,
     load_config,
@@ -42,6 +39,7 @@ from dilu.eval.runner import (
     highway_env,
     make_runner,
 )
+from dilu.llm.specs import EmbeddedLLMSpec, OpenAILLMSpec, ScriptedLLMSpec
 
 __all__ = [
     "VOLATILE_FIELDS",

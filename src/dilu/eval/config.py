@@ -1,8 +1,9 @@
-"""The experiment config schema: which agents, memories, shots, settings and seeds to evaluate.
+"""The experiment config schema, as data: which agents, memories, shots, settings and seeds.
 
-An `AgentSpec` is a picklable recipe for a driver; worker processes and Ray tasks
-call `AgentSpec.build` to make a fresh agent for every episode. `ExperimentConfig`
-is what ``dilu eval CONFIG`` reads from a TOML or JSON file (docs/evaluation.md).
+An `AgentSpec` describes a driver and a `RunnerSpec` where episodes run; `dilu.build`
+makes them (`build_agent`, a fresh agent for every episode, in the worker that runs
+it; `build_runner`). `ExperimentConfig` is what ``dilu eval CONFIG`` reads from a TOML
+or JSON file (docs/evaluation.md).
 """
 
 from __future__ import annotations
@@ -10,44 +11,33 @@ from __future__ import annotations
 import json
 import os
 import sys
-import threading
 from collections.abc import Iterable, Mapping
 from itertools import product
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated, Any, Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS, SETTINGS, HighwaySetting, resolve_setting
 from dilu.describe.highway import DescriptionStyle
 from dilu.errors import ConfigError
-from dilu.eval.memory import SEED_MEMORY, memory_subset
 from dilu.eval.report import AgentInfo, Detail, fingerprint
 from dilu.fast_path import FastPath
-from dilu.safety import SafetyGuard
+from dilu.llm.specs import EmbeddedLLMSpec, LLMSpec, OpenAILLMSpec, ScriptedLLMSpec
+from dilu.prompt import PromptStyle
+from dilu.specs import SEED_MEMORY, DriverSpec, GuardSpec, MemorySpec
 from dilu.types import ExperienceKind
-
-if TYPE_CHECKING:
-    from dilu.eval.runner import Runner
-    from dilu.llm.base import LLMClient
-    from dilu.memory.base import MemoryStore
-    from dilu.policy import Policy
 
 __all__ = [
     "AgentKind",
     "AgentSpec",
     "BaselineKind",
     "DEFAULT_RL_MODEL",
-    "EmbeddedLLMSpec",
     "ExperimentConfig",
-    "LLMSpec",
-    "OpenAILLMSpec",
     "RunnerKind",
     "RunnerSpec",
-    "ScriptedLLMSpec",
     "VideoSpec",
     "baseline_specs",
-    "is_shared_client",
     "load_config",
     "parse_config",
 ]
@@ -67,154 +57,8 @@ class _Spec(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-class EmbeddedLLMSpec(_Spec):
-    """The in-process llama.cpp model (`LlamaCppClient`), offline.
-
-    Attributes:
-        model_path: a GGUF file; ``None`` is the packaged default model.
-        temperature: sampling temperature.
-        max_tokens: most tokens per answer; ``None`` is the client's default.
-        n_threads: CPU threads for the model; ``None`` is all cores.
-        prompt_cache_mib: RAM for earlier prompts' KV states (`LlamaCppClient`);
-            ``None`` is the client's default, ``0`` keeps only the live cache.
-        flash_attn: llama.cpp's flash attention (`LlamaCppClient`); ``None`` is the
-            client's default (off).
-    """
-
-    kind: Literal["embedded"] = "embedded"
-    model_path: str | None = None
-    temperature: float = Field(0.0, ge=0)
-    max_tokens: int | None = Field(None, ge=1)
-    n_threads: int | None = Field(None, ge=1)
-    prompt_cache_mib: float | None = Field(None, ge=0)
-    flash_attn: bool | None = None
-
-    def build(self) -> LLMClient:
-        """Load the model."""
-        from dilu.llm.llama_cpp import LlamaCppClient
-
-        kwargs: dict[str, Any] = {"temperature": self.temperature, "n_threads": self.n_threads}
-        if self.max_tokens is not None:
-            kwargs["max_tokens"] = self.max_tokens
-        if self.prompt_cache_mib is not None:
-            kwargs["prompt_cache_mib"] = self.prompt_cache_mib
-        if self.flash_attn is not None:
-            kwargs["flash_attn"] = self.flash_attn
-        return LlamaCppClient(self.model_path, **kwargs)
-
-    def label(self) -> str:
-        """The model as reports name it."""
-        return Path(self.model_path).stem if self.model_path else "embedded"
-
-
-class OpenAILLMSpec(_Spec):
-    """Any OpenAI-compatible server (`OpenAICompatibleClient`).
-
-    The API key is read from the environment variable ``api_key_env`` when the agent
-    is built; it is never part of the config or of any output.
-
-    Attributes:
-        base_url: the API root, e.g. ``http://127.0.0.1:8000/v1``.
-        model: the model name on the server.
-        api_key_env: the environment variable holding the key, if one is needed.
-        temperature: sampling temperature.
-        max_tokens: most tokens per answer; ``None`` is the client's default.
-        timeout: seconds per request.
-    """
-
-    kind: Literal["openai"] = "openai"
-    base_url: str
-    model: str
-    api_key_env: str | None = "OPENAI_API_KEY"
-    temperature: float = Field(0.0, ge=0)
-    max_tokens: int | None = Field(None, ge=1)
-    timeout: float = Field(60.0, gt=0)
-
-    def build(self) -> LLMClient:
-        """Make the HTTP client."""
-        from dilu.llm.openai_compat import OpenAICompatibleClient
-
-        kwargs: dict[str, Any] = {
-            "api_key_env": self.api_key_env,
-            "temperature": self.temperature,
-            "timeout": self.timeout,
-        }
-        if self.max_tokens is not None:
-            kwargs["max_tokens"] = self.max_tokens
-        return OpenAICompatibleClient(self.base_url, self.model, **kwargs)
-
-    def shared(self) -> LLMClient:
-        """This process's one client for this spec, made on first use.
-
-        The HTTP client holds no per-episode state and is thread-safe, so episodes
-        share its connection pool instead of each paying for a new one (TLS setup
-        alone takes tens of milliseconds). `is_shared_client` tells it apart.
-        """
-        with _shared_lock:
-            client = _shared_clients.get(self)
-            if client is None:
-                client = _shared_clients[self] = self.build()
-            return client
-
-    def label(self) -> str:
-        """The model as reports name it."""
-        return self.model
-
-
-_shared_lock = threading.Lock()
-_shared_clients: dict[OpenAILLMSpec, LLMClient] = {}
-
-
-def _forget_shared_clients() -> None:
-    # A forked child must not use its parent's open connections; it makes its own.
-    global _shared_lock
-    _shared_lock = threading.Lock()
-    _shared_clients.clear()
-
-
-if hasattr(os, "register_at_fork"):
-    os.register_at_fork(after_in_child=_forget_shared_clients)
-
-
-def is_shared_client(llm: object) -> bool:
-    """Whether ``llm`` is a process-wide `OpenAILLMSpec.shared` client (not closed per episode)."""
-    with _shared_lock:
-        return any(llm is client for client in _shared_clients.values())
-
-
-class ScriptedLLMSpec(_Spec):
-    """A scripted model (`dilu.testing.ScriptedLLM`) for CI and tests, never a real result.
-
-    An `ExperimentConfig` accepts it only with ``allow_scripted = true``.
-
-    Attributes:
-        replies: the answers, in turn.
-        cycle: repeat the replies forever.
-        model: the model name it reports.
-    """
-
-    kind: Literal["scripted"] = "scripted"
-    replies: list[str] = Field(min_length=1)
-    cycle: bool = True
-    model: str = "scripted"
-
-    def build(self) -> LLMClient:
-        """Make the scripted client."""
-        from dilu.testing.scripted_llm import ScriptedLLM
-
-        return ScriptedLLM(list(self.replies), cycle=self.cycle, model=self.model)
-
-    def label(self) -> str:
-        """The model as reports name it."""
-        return self.model
-
-
-LLMSpec = Annotated[EmbeddedLLMSpec | OpenAILLMSpec | ScriptedLLMSpec, Field(discriminator="kind")]
-"""Which LLM a DiLu agent uses, chosen by ``kind``: ``embedded``, ``openai`` or ``scripted``."""
-
-
 class AgentSpec(_Spec):
-    """A picklable recipe for one driver; `build` (or calling it) makes a fresh one.
+    """One driver of an evaluation, as data; `dilu.build.build_agent` makes a fresh one.
 
     Memory subsets take the store's experiences in insertion order (optionally only
     those of ``memory_kinds``) and keep the first ``memory_size``; the same store and
@@ -233,10 +77,11 @@ class AgentSpec(_Spec):
         shots: experiences recalled into each prompt.
         intention: the driving intention stated in every question.
         risk_facts: add gaps, closing speeds and time to collision to the description.
-        description: ``"full"`` (default) or ``"compact"``: the scene in short lines
-            and the actions on one line (`HighwayDescriptor` ``style``), with the
-            action meanings in the system text and the recalled examples described
-            the same way; fewer prompt tokens per decision.
+        description: ``"full"`` (default), ``"compact"`` or ``"brief"``: the prompt
+            style (`dilu.prompt.PromptStyle`); compact puts the scene in short lines and
+            the actions on one line (`HighwayDescriptor` ``style``), with the action
+            meanings in the system text and the recalled examples described the same
+            way, for fewer prompt tokens per decision.
         fast_path: act on close, agreeing recalled experiences without the LLM
             (`dilu.FastPath`); ``true`` uses its defaults, a table sets ``min_score``
             and ``min_agree``. Needs a memory.
@@ -353,10 +198,13 @@ class AgentSpec(_Spec):
             for option in ("prompt_cache_mib", "flash_attn"):
                 if option in llm and llm[option] is None:
                     del llm[option]
+            for option, default in (("max_retries", 3), ("choice_mode", "none")):
+                if llm.get("kind") == "openai" and llm.get(option) == default:
+                    del llm[option]
         return data
 
     def check(self) -> None:
-        """Fail now, with a clear message, on what would make every `build` fail.
+        """Fail now, with a clear message, on what would make building every episode's agent fail.
 
         Raises:
             ConfigError: a memory directory or model file does not exist.
@@ -373,54 +221,33 @@ class AgentSpec(_Spec):
                     "create one with 'dilu learn' or 'dilu memory init', or use memory = 'seed'"
                 )
 
-    def build(self) -> Policy:
-        """Make a fresh driver.
+    def driver(self) -> DriverSpec:
+        """The DiLu agent's driver spec (kind ``dilu`` only): what `dilu.build` builds.
 
         Raises:
-            ConfigError: the memory is too small for ``memory_size`` or a file is missing.
-            MissingDependencyError: the backend's optional extra is not installed.
+            ConfigError: the agent is not of kind ``dilu``.
         """
-        if self.kind == "idle":
-            from dilu.eval.baselines import idle_agent
-
-            return idle_agent()
-        if self.kind == "teacher":
-            from dilu.eval.baselines import teacher_agent
-
-            return teacher_agent()
-        if self.kind == "rl":
-            from dilu.eval.baselines import rl_agent
-
-            return rl_agent(Path(str(self.model_path)))
-        return self._build_dilu()
-
-    def __call__(self) -> Policy:
-        """Same as `build`, so a spec is an agent factory."""
-        return self.build()
-
-    def _build_dilu(self) -> Policy:
-        from dilu.agent import DriverAgent
-        from dilu.prompt import prompt_options
-
-        memory = None if self.zero_shot else self._memory()
-        spec = self.llm_spec()
-        llm = spec.shared() if isinstance(spec, OpenAILLMSpec) else spec.build()
-        return DriverAgent(
-            llm,
-            memory,
+        if self.kind != "dilu":
+            raise ConfigError(f"agent {self.name!r} is a {self.kind} agent, not a DiLu driver")
+        memory = None
+        if not self.zero_shot:
+            memory = MemorySpec(
+                source=str(self.memory), size=self.memory_size, kinds=self.memory_kinds
+            )
+        fast_path = FastPath() if self.fast_path is True else (self.fast_path or None)
+        return DriverSpec(
+            name=self.name,
+            llm=self.llm_spec(),
+            memory=memory,
             few_shot=0 if memory is None else self.shots,
-            fast_path=self.fast_path,
-            safety=SafetyGuard(strict=True) if self.safety == "strict" else self.safety,
+            prompt=PromptStyle(
+                description=self.description, risk_facts=self.risk_facts, intention=self.intention
+            ),
+            fast_path=fast_path,
+            safety=GuardSpec(strict=self.safety == "strict") if self.safety else None,
             sticky_margin=self.sticky_margin,
             max_llm_failures=self.max_llm_failures or None,
-            name=self.name,
-            **prompt_options(
-                self.description, risk_facts=self.risk_facts, intention=self.intention
-            ),
         )
-
-    def _memory(self) -> MemoryStore:
-        return memory_subset(str(self.memory), self.memory_size, self.memory_kinds, agent=self.name)
 
 
 class RunnerSpec(_Spec):
@@ -443,15 +270,6 @@ class RunnerSpec(_Spec):
     threads: int = Field(1, ge=1)
     start_method: Literal["spawn", "fork", "forkserver"] = "spawn"
     address: str | None = None
-
-    def runner(self) -> Runner:
-        """The runner this spec describes."""
-        from dilu.eval.runner import make_runner
-
-        address = self.address if self.kind == "ray" else None
-        return make_runner(
-            self.kind, self.workers, self.threads, self.start_method, address=address
-        )
 
 
 class VideoSpec(_Spec):

@@ -14,15 +14,13 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from dilu.errors import ConfigError
+from dilu.specs import SEED_MEMORY
 from dilu.types import ExperienceKind
 
 if TYPE_CHECKING:
     from dilu.memory.faiss_store import FaissMemoryStore
 
-__all__ = ["SEED_MEMORY", "memory_subset"]
-
-SEED_MEMORY = "seed"
-"""The memory name that stands for the experiences shipped with dilu."""
+__all__ = ["memory_subset"]
 
 # Opened stores are cached per thread: loading one may load an embedding model, and an
 # embedder's caches are not shared across threads.

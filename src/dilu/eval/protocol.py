@@ -11,8 +11,10 @@ import logging
 import os
 import re
 from collections.abc import Callable, Iterable, Mapping, Sequence
+from functools import partial
 from pathlib import Path
 
+from dilu.build import build_agent, build_runner
 from dilu.config import PROTOCOL_SEEDS, SETTINGS, HighwaySetting, resolve_setting
 from dilu.errors import ConfigError, MissingDependencyError
 from dilu.eval.config import AgentSpec, ExperimentConfig, RunnerSpec, VideoSpec
@@ -115,7 +117,7 @@ def evaluate(
     chosen_runner = make_runner(runner, workers, threads)
 
     tasks: list[EpisodeTask] = []
-    for info, factory in named:
+    for info, factory, shares_clients in named:
         for setting in resolved:
             for seed in seed_list:
                 video = _video_path(run_dir, videos, info.name, setting.name, seed)
@@ -139,6 +141,7 @@ def evaluate(
                         ),
                         video=str(run_dir.root / video) if run_dir and video else None,
                         video_name=video,
+                        shares_clients=shares_clients,
                     )
                 )
 
@@ -237,7 +240,7 @@ def run_experiment(
     chosen = (
         runner
         if isinstance(runner, Runner)
-        else RunnerSpec.model_validate({**config.runner.model_dump(), **overrides}).runner()
+        else build_runner(RunnerSpec.model_validate({**config.runner.model_dump(), **overrides}))
     )
     report = evaluate(
         specs,
@@ -289,20 +292,21 @@ def _reusable(
     return out
 
 
-def _named_agents(agents: Agents) -> list[tuple[AgentInfo, AgentFactory]]:
-    items: list[tuple[AgentInfo, AgentFactory]]
+def _named_agents(agents: Agents) -> list[tuple[AgentInfo, AgentFactory, bool]]:
+    """Each agent's info, its factory, and whether the factory shares the run's LLM clients."""
+    items: list[tuple[AgentInfo, AgentFactory, bool]]
     if isinstance(agents, AgentSpec):
-        items = [(agents.info(), agents)]
+        items = [(agents.info(), _builder(agents), True)]
     elif isinstance(agents, Mapping):
         items = []
         for name, factory in agents.items():
             if isinstance(factory, AgentSpec):
                 info = factory.info().model_copy(update={"name": name})
+                items.append((info, _builder(factory), True))
             elif callable(factory):
-                info = AgentInfo(name=str(name))
+                items.append((AgentInfo(name=str(name)), factory, False))
             else:
                 raise ConfigError(f"agent {name!r} is {type(factory).__name__}, not a factory")
-            items.append((info, factory))
     elif isinstance(agents, Sequence) and not isinstance(agents, str):
         items = []
         for spec in agents:
@@ -311,11 +315,11 @@ def _named_agents(agents: Agents) -> list[tuple[AgentInfo, AgentFactory]]:
                     f"a list of agents must hold AgentSpecs, got {type(spec).__name__}; "
                     "pass factories as a mapping of name to factory"
                 )
-            items.append((spec.info(), spec))
+            items.append((spec.info(), _builder(spec), True))
     elif callable(agents):
         attribute = getattr(agents, "name", None)
         name = attribute if isinstance(attribute, str) else agents().name
-        items = [(AgentInfo(name=name), agents)]
+        items = [(AgentInfo(name=name), agents, False)]
     else:
         raise ConfigError(
             f"agents must be an AgentSpec, a list of them, a factory, or a mapping of names to "
@@ -323,11 +327,16 @@ def _named_agents(agents: Agents) -> list[tuple[AgentInfo, AgentFactory]]:
         )
     if not items:
         raise ConfigError("no agents to evaluate")
-    names = [info.name for info, _ in items]
+    names = [info.name for info, _, _ in items]
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise ConfigError(f"agent names repeat: {repeated}; give every agent its own name")
     return items
+
+
+def _builder(spec: AgentSpec) -> AgentFactory:
+    """A picklable factory of fresh agents for ``spec``, taking the run's LLM clients."""
+    return partial(build_agent, spec)
 
 
 def _settings(

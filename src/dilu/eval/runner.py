@@ -3,7 +3,9 @@
 Every runner executes the same `run_task` on the same picklable `EpisodeTask`, and a
 task builds its own agent and environment, so the records are identical whichever
 runner ran them. Threads suit LLM-bound agents (the model call is I/O and the calls of
-concurrent episodes overlap); processes and Ray suit CPU-bound ones.
+concurrent episodes overlap); processes and Ray suit CPU-bound ones. Episodes that talk
+to the same LLM server share its client through an `LLMClientPool`, which the run (or
+the worker process) owns and closes.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 import concurrent.futures as cf
 import logging
 import multiprocessing
+import multiprocessing.util
 import os
 import queue
 import signal
@@ -31,6 +34,7 @@ from dilu.episode import run_episode
 from dilu.errors import ConfigError, DiLuError, MissingDependencyError
 from dilu.eval.report import AgentInfo, Detail, EpisodeRecord
 from dilu.llm.base import LLMClient
+from dilu.llm.pool import LLMClientPool
 from dilu.policy import Policy
 
 __all__ = [
@@ -49,8 +53,9 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
-AgentFactory = Callable[[], Policy]
-"""Makes a fresh driver; called once per episode (in the worker that runs it)."""
+AgentFactory = Callable[..., Policy]
+"""Makes a fresh driver; called once per episode (in the worker that runs it), with no
+arguments, or with ``clients=`` (the run's `LLMClientPool`) for a task that shares them."""
 
 EnvFactory = Callable[[HighwaySetting, bool], Environment]
 """Makes a fresh environment for a setting; the flag asks for rendering (videos)."""
@@ -78,6 +83,8 @@ class EpisodeTask:
         fingerprint: the task's fingerprint, stored in the record.
         video: where to write the episode's video (``None`` for no video).
         video_name: the video's name as the record gives it.
+        shares_clients: ``agent`` takes ``clients=``, the run's shared LLM clients
+            (the factories `dilu.eval.evaluate` makes of agent specs do).
     """
 
     agent: AgentFactory
@@ -90,15 +97,21 @@ class EpisodeTask:
     fingerprint: str
     video: str | None = None
     video_name: str | None = None
+    shares_clients: bool = False
 
 
-def run_task(task: EpisodeTask) -> EpisodeRecord:
+def run_task(task: EpisodeTask, clients: LLMClientPool | None = None) -> EpisodeRecord:
     """Build the task's agent and environment, run the episode and record it.
 
     Failures while driving become an episode with outcome ``error``; failures while
     building the agent or environment raise, since every other episode would fail too.
+
+    Args:
+        task: the episode.
+        clients: LLM clients shared with the run's other episodes, for a task that
+            shares them; the agent's own client is closed after the episode.
     """
-    policy = task.agent()
+    policy = task.agent(clients=clients) if task.shares_clients else task.agent()
     if not isinstance(policy, Policy):
         raise ConfigError(
             f"the factory of agent {task.info.name!r} returned {type(policy).__name__}, "
@@ -112,7 +125,7 @@ def run_task(task: EpisodeTask) -> EpisodeRecord:
         video = _write_video(task, env, frames, len(result.steps)) if render else None
     finally:
         env.close()
-        _release(policy)
+        _release(policy, clients)
     record = EpisodeRecord.from_episode(
         result,
         agent=task.info,
@@ -151,11 +164,9 @@ def _write_video(
     return task.video_name or task.video
 
 
-def _release(policy: Policy) -> None:
-    from dilu.eval.config import is_shared_client
-
+def _release(policy: Policy, clients: LLMClientPool | None) -> None:
     llm = getattr(policy, "llm", None)
-    if isinstance(llm, LLMClient) and not is_shared_client(llm):
+    if isinstance(llm, LLMClient) and not (clients is not None and clients.shares(llm)):
         try:
             llm.close()
         except Exception:  # noqa: BLE001 - releasing must not hide the episode's result
@@ -193,9 +204,10 @@ class SequentialRunner(Runner):
         super().__init__(1)
 
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
-        """Run the tasks in order."""
-        for task in tasks:
-            yield run_task(task)
+        """Run the tasks in order, sharing LLM clients among them."""
+        with LLMClientPool() as clients:
+            for task in tasks:
+                yield run_task(task, clients)
 
 
 class _PoolRunner(Runner):
@@ -204,6 +216,12 @@ class _PoolRunner(Runner):
 
     def _abandon(self, executor: cf.Executor) -> None:
         """Stop the running episodes of a run that ends early, where that is possible."""
+
+    def _submit(
+        self, executor: cf.Executor, task: EpisodeTask, clients: LLMClientPool
+    ) -> cf.Future[EpisodeRecord]:
+        """Start one task, sharing this run's LLM clients (threads of this process)."""
+        return executor.submit(run_task, task, clients)
 
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
         """Run the tasks ``workers`` at a time.
@@ -215,9 +233,10 @@ class _PoolRunner(Runner):
         if not tasks:
             return
         executor = self._executor()
+        clients = LLMClientPool()
         finished = False
         try:
-            futures = [executor.submit(run_task, t) for t in tasks]
+            futures = [self._submit(executor, t, clients) for t in tasks]
             for future in cf.as_completed(futures):
                 yield future.result()
             finished = True
@@ -225,6 +244,7 @@ class _PoolRunner(Runner):
             if not finished:
                 self._abandon(executor)
             executor.shutdown(wait=True, cancel_futures=True)
+            clients.close()
 
 
 class ThreadRunner(_PoolRunner):
@@ -259,7 +279,8 @@ class ProcessRunner(_PoolRunner):
     Workers leave nothing behind: they ignore Ctrl-C (this process stops them when
     its run ends early), and each one exits within about a second of this process
     dying, even by SIGKILL (a parent-death signal on Linux, a watch thread
-    everywhere), so no worker or resource tracker lives on under PID 1.
+    everywhere), so no worker or resource tracker lives on under PID 1. Each worker
+    owns the LLM clients its episodes share, and closes them when it exits.
 
     Args:
         workers: processes.
@@ -306,6 +327,12 @@ class ProcessRunner(_PoolRunner):
 
     def _abandon(self, executor: cf.Executor) -> None:
         _stop_workers(executor)
+
+    def _submit(
+        self, executor: cf.Executor, task: EpisodeTask, clients: LLMClientPool
+    ) -> cf.Future[EpisodeRecord]:
+        """Start one task in a worker, which shares its own clients (a pool does not pickle)."""
+        return executor.submit(_run_in_worker, task)
 
     def run(self, tasks: Sequence[EpisodeTask]) -> Iterator[EpisodeRecord]:
         """Run the tasks; yield each record as its episode ends."""
@@ -354,6 +381,7 @@ def _stop_workers(executor: cf.Executor) -> None:
 
 
 _results_queue: Any = None
+_worker_clients: LLMClientPool | None = None
 
 _PARENT_POLL_S = 0.5
 _PR_SET_PDEATHSIG = 1  # from <linux/prctl.h>
@@ -368,8 +396,11 @@ def _init_worker(owner: int | None, deathsig: bool, results: Any) -> None:
         deathsig: also ask Linux for SIGTERM when the parent dies.
         results: the queue `_run_batch` sends records on, if any.
     """
-    global _results_queue
+    global _results_queue, _worker_clients
     _results_queue = results
+    # The worker owns the clients its episodes share; they are closed as it exits.
+    _worker_clients = LLMClientPool()
+    multiprocessing.util.Finalize(_worker_clients, _worker_clients.close, exitpriority=10)
     # On Ctrl-C the owner gets the KeyboardInterrupt and stops the workers itself.
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if deathsig and sys.platform.startswith("linux"):
@@ -398,6 +429,17 @@ def _exit_when_orphaned(parent: int) -> None:
     while os.getppid() == parent:
         time.sleep(_PARENT_POLL_S)
     os._exit(1)
+
+
+def _run_in_worker(task: EpisodeTask) -> EpisodeRecord:
+    """In a worker process: run one task with the worker's shared LLM clients."""
+    return run_task(task, _worker_clients)
+
+
+def _run_on_ray(task: EpisodeTask) -> EpisodeRecord:
+    """In a Ray worker: run one task; the clients it makes are closed when it ends."""
+    with LLMClientPool() as clients:
+        return run_task(task, clients)
 
 
 def _run_batch(tasks: list[EpisodeTask], threads: int) -> int:
@@ -465,7 +507,7 @@ class RayRunner(Runner):
         pending: list[Any] = []
         try:
             remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False)(
-                run_task
+                _run_on_ray
             )
             pending = [remote.remote(t) for t in tasks]
             while pending:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from dilu.testing.scripted_llm import ScriptedLLM
+from dilu.llm.scripted import ScriptedLLM
 from dilu.testing.tiny_env import TinyEnvironment
 
 __all__ = [

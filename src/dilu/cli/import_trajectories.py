@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any, TextIO
 
+from dilu.cli.common import add_llm_arguments, llm_spec_of
 from dilu.errors import ConfigError
 from dilu.trajectories.actions import ActionThresholds
 from dilu.trajectories.importer import (
@@ -141,8 +142,6 @@ def add_import_trajectories_parser(subparsers: Any) -> argparse.ArgumentParser:
         "another action)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress, only the summary")
-    from dilu.cli.common import add_llm_arguments
-
     add_llm_arguments(p)
     p.set_defaults(func=run_import_trajectories)
     return p
@@ -212,10 +211,10 @@ def run_import_trajectories(args: argparse.Namespace) -> int:
     )
     explainer = None
     if args.reasoning == "llm":
-        from dilu.cli.common import build_llm
+        from dilu.build import build_llm
         from dilu.trajectories.explain import LLMExplainer, TeacherExplainer
 
-        explainer = LLMExplainer(build_llm(args), fallback=TeacherExplainer())
+        explainer = LLMExplainer(build_llm(llm_spec_of(args)), fallback=TeacherExplainer())
     out = Path(args.out)
     existing = (out / "MANIFEST.json").exists()
     if existing and args.embedder:

@@ -1,4 +1,8 @@
-"""`ScriptedLLM`: a test double that answers from a script instead of a model."""
+"""`ScriptedLLM`: an LLM client that answers from a script instead of a model.
+
+It stands in for a model in tests and examples (``dilu.testing`` exports it) and in the
+CI smoke evaluation (an eval config's ``kind = "scripted"`` LLM); it is never a default.
+"""
 
 from __future__ import annotations
 
@@ -16,7 +20,7 @@ Responder = Callable[[Sequence[Message], GenerationSettings | None], "str | LLME
 
 
 class ScriptedLLM(LLMClient):
-    """Answers each request with the next scripted reply; for tests and examples, never a default.
+    """Answers each request with the next scripted reply: for tests, examples and CI only.
 
     A reply is a string, an `LLMError` instance (raised instead of answering), or the
     script is a callable ``(messages, settings) -> str | LLMError``. A list script is
