@@ -55,7 +55,7 @@ def build_llm(spec: LLMSpec) -> LLMClient:
             kwargs["prompt_cache_mib"] = spec.prompt_cache_mib
         if spec.flash_attn is not None:
             kwargs["flash_attn"] = spec.flash_attn
-        return LlamaCppClient(spec.model_path, **kwargs)
+        return LlamaCppClient(spec.model_path, lora=spec.lora, **kwargs)
     if spec.kind == "openai":
         from dilu.llm.openai_compat import OpenAICompatibleClient
 

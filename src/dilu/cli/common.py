@@ -79,7 +79,12 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         default="http://127.0.0.1:8000/v1",
         help="server URL (openai; default: http://127.0.0.1:8000/v1, a server on this machine)",
     )
-    g.add_argument("--model", default=None, help="model name on the server (openai)")
+    g.add_argument(
+        "--model",
+        default=None,
+        help="model name on the server (openai); for the embedded model, the same as "
+        "--model-path (a packaged or distilled model name, or a GGUF file)",
+    )
     g.add_argument(
         "--api-key-env",
         default="OPENAI_API_KEY",
@@ -91,6 +96,12 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         help="the embedded model: a GGUF file or a packaged model name "
         f"({DEFAULT_MODEL}, the default; "
         f"{', '.join(n for n in PACKAGED_MODELS if n != DEFAULT_MODEL)})",
+    )
+    g.add_argument(
+        "--lora",
+        default=None,
+        metavar="ADAPTER",
+        help="a GGUF LoRA adapter applied to the embedded model (dilu distill export writes one)",
     )
     g.add_argument("--temperature", type=float, default=0.0)
     g.add_argument("--max-tokens", type=int, default=None, help="most tokens per answer")
@@ -141,6 +152,8 @@ def llm_spec_of(args: argparse.Namespace, *, n_threads: int | None = None) -> LL
     """
     from dilu.llm.specs import EmbeddedLLMSpec, OpenAILLMSpec
 
+    if args.llm == "openai" and args.lora is not None:
+        raise ConfigError("--lora applies to the embedded model; an OpenAI server loads its own")
     if args.llm == "openai" and not args.model:
         raise ConfigError("--llm openai needs --model NAME (the model name on the server)")
     try:
@@ -155,8 +168,11 @@ def llm_spec_of(args: argparse.Namespace, *, n_threads: int | None = None) -> LL
                 max_retries=args.max_retries,
                 choice_mode=args.choice_mode,
             )
+        if args.model is not None and args.model_path is not None:
+            raise ConfigError("give the embedded model once: --model or --model-path, not both")
         return EmbeddedLLMSpec(
-            model_path=args.model_path,
+            model_path=args.model_path or args.model,
+            lora=args.lora,
             temperature=args.temperature,
             max_tokens=args.max_tokens,
             n_threads=n_threads,
@@ -196,6 +212,7 @@ def llm_description(spec: LLMSpec) -> dict[str, Any]:
         return {
             "backend": "embedded",
             "model_path": spec.model_path,
+            "lora": spec.lora,
             "temperature": spec.temperature,
             "max_tokens": spec.max_tokens,
         }
@@ -294,8 +311,9 @@ def fast_path_of(args: argparse.Namespace) -> FastPath | None:
 
 
 def reasoning_style_of(args: argparse.Namespace) -> ReasoningStyle:
-    """The teacher's reasoning style for the run's description (compact with ``--compact``)."""
-    return "compact" if args.description == "compact" else "full"
+    """The teacher's reasoning style for the run's description (its own name but for full)."""
+    styles: dict[str, ReasoningStyle] = {"compact": "compact", "brief": "brief"}
+    return styles.get(args.description, "full")
 
 
 def guard_spec_of(args: argparse.Namespace) -> GuardSpec | None:

@@ -67,7 +67,16 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         const="compact",
         default="full",
         help="describe scenes in short lines and actions on one line: fewer prompt tokens, "
-        "faster decisions (docs/embedded-llm.md)",
+        "faster decisions (docs/embedded-llm.md); the same as --description compact",
+    )
+    p.add_argument(
+        "--description",
+        dest="description",
+        choices=["full", "compact", "brief"],
+        default="full",
+        help="how scenes are described: full sentences (default), compact lines, or brief "
+        "relative numbers with times to collision, the prompt distilled models are trained "
+        "on (docs/distill.md)",
     )
     p.add_argument("--quiet", action="store_true", help="print only each episode's result")
     add_llm_arguments(p)

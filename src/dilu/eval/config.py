@@ -195,7 +195,7 @@ class AgentSpec(_Spec):
             del data["sticky_margin"]
         llm = data.get("llm")
         if isinstance(llm, dict):
-            for option in ("prompt_cache_mib", "flash_attn"):
+            for option in ("prompt_cache_mib", "flash_attn", "lora"):
                 if option in llm and llm[option] is None:
                     del llm[option]
             for option, default in (("max_retries", 3), ("choice_mode", "none")):

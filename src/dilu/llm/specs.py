@@ -34,6 +34,8 @@ class EmbeddedLLMSpec(_Spec):
             ``None`` is the client's default, ``0`` keeps only the live cache.
         flash_attn: llama.cpp's flash attention (`LlamaCppClient`); ``None`` is the
             client's default (off).
+        lora: a GGUF LoRA adapter applied at load (``dilu distill export`` writes
+            one; a distilled model's name brings its own).
     """
 
     kind: Literal["embedded"] = "embedded"
@@ -43,10 +45,12 @@ class EmbeddedLLMSpec(_Spec):
     n_threads: int | None = Field(None, ge=1)
     prompt_cache_mib: float | None = Field(None, ge=0)
     flash_attn: bool | None = None
+    lora: str | None = None
 
     def label(self) -> str:
         """The model as reports name it."""
-        return Path(self.model_path).stem if self.model_path else "embedded"
+        name = Path(self.model_path).stem if self.model_path else "embedded"
+        return f"{name}+{Path(self.lora).stem}" if self.lora else name
 
 
 class OpenAILLMSpec(_Spec):
