@@ -234,13 +234,17 @@ def test_fast_path_and_safety_reach_the_agent() -> None:
 def test_options_left_off_keep_old_fingerprints() -> None:
     # Output folders written before fast_path/safety existed must still resume; the
     # max_llm_failures run-control knob is never part of the fingerprint.
-    spec = AgentSpec(name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]))
+    # Lessons are shown by default now; agents recorded before name lessons = false, which
+    # leaves their fingerprint as it was.
+    spec = AgentSpec(
+        name="a", kind="dilu", memory="seed", llm=ScriptedLLMSpec(replies=["x"]), lessons=False
+    )
     data = spec.model_dump(mode="json")
     assert "fast_path" in data
     from dilu.eval.report import fingerprint
 
     del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
-    del data["max_llm_failures"]
+    del data["max_llm_failures"], data["shot_order"], data["lessons"]
     assert spec.info().fingerprint == fingerprint(data)
 
 
@@ -259,10 +263,13 @@ def test_sticky_margin_reaches_the_agent_and_its_fingerprint() -> None:
 def test_embedded_cache_and_attention_options_are_fingerprinted_only_when_set() -> None:
     from dilu.eval.report import fingerprint
 
-    plain = AgentSpec(name="a", kind="dilu", memory="seed", llm=EmbeddedLLMSpec(n_threads=1))
+    plain = AgentSpec(
+        name="a", kind="dilu", memory="seed", llm=EmbeddedLLMSpec(n_threads=1), lessons=False
+    )
     data = plain.model_dump(mode="json")
     del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
-    del data["max_llm_failures"], data["llm"]["prompt_cache_mib"], data["llm"]["flash_attn"]
+    del data["max_llm_failures"], data["shot_order"], data["lessons"]
+    del data["llm"]["prompt_cache_mib"], data["llm"]["flash_attn"], data["llm"]["lora"]
     assert plain.info().fingerprint == fingerprint(data)
     live_only = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, prompt_cache_mib=0)})
     assert live_only.info().fingerprint != plain.info().fingerprint

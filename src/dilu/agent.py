@@ -152,6 +152,7 @@ class DriverAgent(Policy):
                 system_prompt=style.system_prompt,
                 intention=style.intention,
                 shot_order=style.shot_order,
+                lessons=style.lessons,
             )
         )
         self.generation = generation

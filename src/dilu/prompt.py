@@ -22,6 +22,7 @@ __all__ = [
     "BRIEF_SYSTEM_PROMPT",
     "COMPACT_SYSTEM_PROMPT",
     "DEFAULT_SYSTEM_PROMPT",
+    "LESSON_PREFIX",
     "SYSTEM_PROMPTS",
     "PromptBuilder",
     "PromptStyle",
@@ -80,6 +81,10 @@ SYSTEM_PROMPTS: dict[DescriptionStyle, str] = {
 """The system text that goes with each description style."""
 
 
+LESSON_PREFIX = "Lesson from an earlier mistake:"
+"""How `PromptBuilder` introduces a recalled correction's lesson."""
+
+
 class PromptStyle(BaseModel):
     """How a driver's questions read: the description style, its facts, the intention, the layout.
 
@@ -96,6 +101,7 @@ class PromptStyle(BaseModel):
         risk_facts: add gaps, closing speeds and time to collision to the description.
         intention: the driving intention stated in every question.
         shot_order: how recalled experiences are laid out (`PromptBuilder`).
+        lessons: show a recalled correction's lesson with its reasoning (`PromptBuilder`).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -104,6 +110,7 @@ class PromptStyle(BaseModel):
     risk_facts: bool = False
     intention: str = DEFAULT_INTENTION
     shot_order: ShotOrder = "stable"
+    lessons: bool = True
 
     @property
     def system_prompt(self) -> str:
@@ -145,6 +152,10 @@ class PromptBuilder:
         intention: the driving intention stated in every question.
         shot_order: ``"stable"``, ``"reuse"`` or ``"similarity"``.
         reuse_history: how many earlier layouts ``"reuse"`` remembers.
+        lessons: a recalled experience that carries a lesson (a reflection's "strategy
+            to avoid similar errors") shows it as a line ``Lesson from an earlier
+            mistake: ...`` just before its decision line, so the lesson reaches later
+            prompts as the paper's memory does. ``False`` shows the reasoning alone.
     """
 
     def __init__(
@@ -153,6 +164,7 @@ class PromptBuilder:
         intention: str = DEFAULT_INTENTION,
         shot_order: ShotOrder = "stable",
         reuse_history: int = 32,
+        lessons: bool = True,
     ) -> None:
         if shot_order not in ("similarity", "stable", "reuse"):
             raise ConfigError(
@@ -164,6 +176,7 @@ class PromptBuilder:
         self.intention = intention
         self.shot_order: ShotOrder = shot_order
         self.reuse_history = reuse_history
+        self.lessons = lessons
         self._layouts: list[tuple[str, ...]] = []
         self._lock = threading.Lock()
 
@@ -187,11 +200,20 @@ class PromptBuilder:
             messages.append(
                 Message(role="user", content=self.question(exp.scenario, exp.actions or ""))
             )
-            messages.append(Message(role="assistant", content=exp.reasoning.strip()))
+            messages.append(Message(role="assistant", content=self.answer(exp)))
         messages.append(
             Message(role="user", content=self.question(scenario.description, scenario.actions))
         )
         return messages
+
+    def answer(self, exp: Experience) -> str:
+        """A recalled experience's answer as the prompt shows it: reasoning, lesson, decision."""
+        text = exp.reasoning.strip()
+        if not (self.lessons and exp.lesson and exp.lesson.strip()):
+            return text
+        lesson = f"{LESSON_PREFIX} {' '.join(exp.lesson.split())}"
+        body, newline, last = text.rpartition("\n")
+        return f"{body}\n{lesson}\n{last}" if newline else f"{lesson}\n{text}"
 
     def _reuse_layout(self, shots: list[Experience]) -> list[Experience]:
         """``shots`` (in stable order) led by the longest run an earlier layout led with."""

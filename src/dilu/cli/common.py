@@ -14,13 +14,14 @@ from typing import TYPE_CHECKING, Any
 
 from pydantic import ValidationError
 
-from dilu.config import SETTINGS, HighwaySetting, resolve_setting
+from dilu.config import DEFAULT_INTENTION, SETTINGS, HighwaySetting, resolve_setting
 from dilu.errors import ConfigError
 from dilu.llm.models import DEFAULT_MODEL, PACKAGED_MODELS
 
 if TYPE_CHECKING:
     from dilu.fast_path import FastPath
     from dilu.llm.specs import LLMSpec
+    from dilu.prompt import PromptStyle
     from dilu.specs import GuardSpec, MemorySpec
     from dilu.teacher import ReasoningStyle
 
@@ -28,6 +29,7 @@ __all__ = [
     "add_fast_safe_arguments",
     "add_llm_arguments",
     "add_memory_arguments",
+    "add_prompt_arguments",
     "add_setting_arguments",
     "fast_path_of",
     "guard_spec_of",
@@ -35,6 +37,7 @@ __all__ = [
     "llm_failure_limit",
     "llm_spec_of",
     "memory_spec_of",
+    "prompt_style_of",
     "reasoning_style_of",
     "setting_of",
     "write_json",
@@ -217,6 +220,61 @@ def llm_description(spec: LLMSpec) -> dict[str, Any]:
             "max_tokens": spec.max_tokens,
         }
     return {"backend": spec.kind, **spec.model_dump(exclude={"kind"})}
+
+
+def add_prompt_arguments(parser: argparse.ArgumentParser) -> None:
+    """How questions read: the description style, its facts, the intention, the examples' layout."""
+    g = parser.add_argument_group("prompt")
+    g.add_argument(
+        "--description",
+        dest="description",
+        choices=["full", "compact", "brief"],
+        default="full",
+        help="how scenes are described: full sentences (default), compact lines, or brief "
+        "relative numbers with times to collision, the prompt distilled models are trained "
+        "on (docs/distill.md)",
+    )
+    g.add_argument(
+        "--compact",
+        dest="description",
+        action="store_const",
+        const="compact",
+        help="the same as --description compact: fewer prompt tokens, faster decisions "
+        "(docs/embedded-llm.md)",
+    )
+    g.add_argument(
+        "--risk-facts",
+        action="store_true",
+        help="add gaps, closing speeds and time to collision to the description",
+    )
+    g.add_argument("--intention", default=DEFAULT_INTENTION, help="the driving intention")
+    g.add_argument(
+        "--shot-order",
+        choices=["stable", "reuse", "similarity"],
+        default="stable",
+        help="how recalled examples are laid out: stable (oldest first, the default: more of "
+        "each prompt repeats the last one's), reuse, or similarity (the most similar right "
+        "before the question)",
+    )
+    g.add_argument(
+        "--no-lessons",
+        dest="lessons",
+        action="store_false",
+        help="show a recalled correction's reasoning without its lesson",
+    )
+
+
+def prompt_style_of(args: argparse.Namespace) -> PromptStyle:
+    """The prompt style the ``add_prompt_arguments`` options name."""
+    from dilu.prompt import PromptStyle
+
+    return PromptStyle(
+        description=args.description,
+        risk_facts=args.risk_facts,
+        intention=args.intention,
+        shot_order=args.shot_order,
+        lessons=args.lessons,
+    )
 
 
 def add_memory_arguments(parser: argparse.ArgumentParser) -> None:

@@ -17,6 +17,7 @@ from dilu.cli.common import (
     add_fast_safe_arguments,
     add_llm_arguments,
     add_memory_arguments,
+    add_prompt_arguments,
     add_setting_arguments,
     fast_path_of,
     guard_spec_of,
@@ -24,10 +25,11 @@ from dilu.cli.common import (
     llm_failure_limit,
     llm_spec_of,
     memory_spec_of,
+    prompt_style_of,
     setting_of,
     write_json,
 )
-from dilu.config import DEFAULT_INTENTION, PROTOCOL_SEEDS
+from dilu.config import PROTOCOL_SEEDS
 from dilu.errors import ConfigError, LLMUnavailableError
 from dilu.types import DecisionPath, EpisodeResult, StepRecord
 from dilu.versions import package_versions
@@ -54,30 +56,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="decisions per episode at most")
     p.add_argument("--out", default=None, help="output directory (default: runs/drive-<time>)")
     p.add_argument("--video", action="store_true", help="write an mp4 of each episode")
-    p.add_argument("--intention", default=DEFAULT_INTENTION, help="the driving intention")
-    p.add_argument(
-        "--risk-facts",
-        action="store_true",
-        help="add gaps, closing speeds and time to collision to the description",
-    )
-    p.add_argument(
-        "--compact",
-        dest="description",
-        action="store_const",
-        const="compact",
-        default="full",
-        help="describe scenes in short lines and actions on one line: fewer prompt tokens, "
-        "faster decisions (docs/embedded-llm.md); the same as --description compact",
-    )
-    p.add_argument(
-        "--description",
-        dest="description",
-        choices=["full", "compact", "brief"],
-        default="full",
-        help="how scenes are described: full sentences (default), compact lines, or brief "
-        "relative numbers with times to collision, the prompt distilled models are trained "
-        "on (docs/distill.md)",
-    )
+    add_prompt_arguments(p)
     p.add_argument("--quiet", action="store_true", help="print only each episode's result")
     add_llm_arguments(p)
     add_memory_arguments(p)
@@ -101,7 +80,6 @@ def run(args: argparse.Namespace) -> int:
     """Run ``dilu drive``."""
     from dilu.build import build_driver
     from dilu.envs.highway import HighwayEnvironment
-    from dilu.prompt import PromptStyle
     from dilu.specs import DriverSpec
 
     # Everything that can be refused is refused before the output folder exists.
@@ -122,9 +100,7 @@ def run(args: argparse.Namespace) -> int:
         llm=llm_spec_of(args),
         memory=memory_spec,
         few_shot=args.few_shot,
-        prompt=PromptStyle(
-            description=args.description, risk_facts=args.risk_facts, intention=args.intention
-        ),
+        prompt=prompt_style_of(args),
         fast_path=fast_path,
         safety=guard_spec_of(args),
         sticky_margin=args.sticky_margin,
@@ -146,6 +122,8 @@ def run(args: argparse.Namespace) -> int:
         "intention": args.intention,
         "risk_facts": args.risk_facts,
         "description": args.description,
+        "shot_order": args.shot_order,
+        "lessons": args.lessons,
         "fast_path": fast_path.model_dump() if fast_path is not None else None,
         "safety": args.safety,
         "sticky_margin": args.sticky_margin,

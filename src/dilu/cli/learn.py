@@ -11,11 +11,13 @@ from typing import TYPE_CHECKING, Any
 from dilu.cli.common import (
     add_fast_safe_arguments,
     add_llm_arguments,
+    add_prompt_arguments,
     add_setting_arguments,
     guard_spec_of,
     llm_description,
     llm_failure_limit,
     llm_spec_of,
+    prompt_style_of,
     reasoning_style_of,
     setting_of,
     write_json,
@@ -25,6 +27,7 @@ from dilu.errors import ConfigError
 
 if TYPE_CHECKING:
     from dilu.llm.base import LLMClient
+    from dilu.llm.specs import LLMSpec
     from dilu.memory.faiss_store import FaissMemoryStore
     from dilu.reflect.base import Reflector
 
@@ -110,15 +113,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="keep at most N success frames per episode, evenly spread (default: no limit)",
     )
     p.add_argument("--no-success", action="store_true", help="keep no success memories")
+    add_prompt_arguments(p)
     p.add_argument(
-        "--compact",
-        dest="description",
-        action="store_const",
-        const="compact",
-        default="full",
-        help="describe scenes in short lines (as dilu drive --compact); stored experiences "
-        "keep the text the agent read, and the teacher reflector writes its corrections "
-        "in its compact reasoning style",
+        "--reflection-model",
+        default=None,
+        metavar="MODEL",
+        help="reflect with another model than the one that drives, as the paper reflects with "
+        "GPT-4 and drives with GPT-3.5 (--reflector llm): an embedded model name or GGUF "
+        "file, or with --reflection-base-url a server's model name (default: the driver's)",
+    )
+    p.add_argument(
+        "--reflection-base-url",
+        default=None,
+        help="the OpenAI-compatible server of --reflection-model; its key is read from "
+        "--api-key-env",
     )
     add_fast_safe_arguments(
         p,
@@ -221,15 +229,42 @@ def build_reflector(args: argparse.Namespace, llm: LLMClient) -> Reflector | Non
     )
 
 
+def reflection_spec_of(args: argparse.Namespace) -> LLMSpec | None:
+    """The model ``--reflection-model`` names, or ``None`` to reflect with the driver's.
+
+    Raises:
+        ConfigError: the options do not fit together or a value is out of range.
+    """
+    from dilu.llm.specs import EmbeddedLLMSpec, OpenAILLMSpec
+
+    if args.reflection_model is None:
+        if args.reflection_base_url is not None:
+            raise ConfigError("--reflection-base-url needs --reflection-model, the model there")
+        return None
+    if args.reflector != "llm":
+        raise ConfigError("--reflection-model is the model of --reflector llm; drop one of them")
+    try:
+        if args.reflection_base_url is not None:
+            return OpenAILLMSpec(
+                base_url=args.reflection_base_url,
+                model=args.reflection_model,
+                api_key_env=args.api_key_env,
+                timeout=args.timeout,
+                max_retries=args.max_retries,
+            )
+        return EmbeddedLLMSpec(model_path=args.reflection_model, n_threads=_llm_threads(args))
+    except ValueError as exc:
+        raise ConfigError(f"bad reflection model option: {exc}") from None
+
+
 def run(args: argparse.Namespace) -> int:
     """Run ``dilu learn``."""
-    from dilu.build import build_driver
+    from dilu.build import build_driver, build_llm
     from dilu.envs.highway import HighwayEnvironment
     from dilu.eval.plots import plot_learning
     from dilu.learning import Learner, LearningEpisode, SuccessSampler, read_learning_log
     from dilu.memory.faiss_store import FaissMemoryStore
     from dilu.progress import Progress
-    from dilu.prompt import PromptStyle
     from dilu.specs import DriverSpec, MemorySpec
 
     if args.max_steps is not None and args.max_steps < 1:
@@ -269,19 +304,21 @@ def run(args: argparse.Namespace) -> int:
         # Resolved, so a folder named like the seed memory is still that folder.
         memory=MemorySpec(source=str(Path(args.memory).resolve()), mode="open"),
         few_shot=args.few_shot,
-        prompt=PromptStyle(description=args.description),
+        prompt=prompt_style_of(args),
         safety=guard_spec_of(args),
         max_llm_failures=failure_limit,
     )
+    reflection_spec = reflection_spec_of(args)
     open_or_create_store(Path(args.memory), args.embedder).close()
     agent = build_driver(spec)
     llm, memory = agent.llm, agent.memory
+    reflection_llm = build_llm(reflection_spec) if reflection_spec is not None else None
     # build_driver opened the store itself: a FaissMemoryStore.
     assert isinstance(memory, FaissMemoryStore)
     staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
     learner = Learner(
         staged if staged is not None else memory,
-        build_reflector(args, llm),
+        build_reflector(args, reflection_llm or llm),
         sampler=sampler,
         mode=args.mode,
     )
@@ -295,7 +332,10 @@ def run(args: argparse.Namespace) -> int:
         "memory_size_at_start": len(memory),
         "few_shot": args.few_shot,
         "description": args.description,
+        "shot_order": args.shot_order,
+        "lessons": args.lessons,
         "reflector": args.reflector,
+        "reflection_llm": llm_description(reflection_spec) if reflection_spec else None,
         "lookback": args.lookback,
         "teacher_check": args.teacher_check,
         "safety": args.safety,
@@ -354,6 +394,8 @@ def run(args: argparse.Namespace) -> int:
         bar.close()
         env.close()
         llm.close()
+        if reflection_llm is not None:
+            reflection_llm.close()
         memory.close()
         if staged is not None:
             staged.close()

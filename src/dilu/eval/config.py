@@ -24,7 +24,7 @@ from dilu.errors import ConfigError
 from dilu.eval.report import AgentInfo, Detail, fingerprint
 from dilu.fast_path import FastPath
 from dilu.llm.specs import EmbeddedLLMSpec, LLMSpec, OpenAILLMSpec, ScriptedLLMSpec
-from dilu.prompt import PromptStyle
+from dilu.prompt import PromptStyle, ShotOrder
 from dilu.specs import SEED_MEMORY, DriverSpec, GuardSpec, MemorySpec
 from dilu.types import ExperienceKind
 
@@ -88,6 +88,11 @@ class AgentSpec(_Spec):
         safety: veto plainly unsafe actions with the teacher's physics check
             (`dilu.SafetyGuard`) before they run; ``"strict"`` also vetoes safe actions
             that fall short of the teacher's own margins (``SafetyGuard(strict=True)``).
+        shot_order: how recalled examples are laid out: ``"stable"`` (default, oldest
+            first), ``"reuse"`` or ``"similarity"`` (the most similar next to the
+            question, as the paper's order reversed); see `dilu.prompt.PromptBuilder`.
+        lessons: show a recalled correction's lesson with its reasoning (default
+            ``true``); records made before lessons were shown name ``lessons = false``.
         sticky_margin: keep the previous prompt's examples while they score within this
             margin of the ``shots``-th best (`DriverAgent` ``sticky_margin``); fewer
             prompt tokens to process per decision. ``None`` (default): the nearest.
@@ -109,6 +114,8 @@ class AgentSpec(_Spec):
     intention: str = DEFAULT_INTENTION
     risk_facts: bool = False
     description: DescriptionStyle = "full"
+    shot_order: ShotOrder = "stable"
+    lessons: bool = True
     fast_path: bool | FastPath = False
     safety: bool | Literal["strict"] = False
     sticky_margin: float | None = Field(None, ge=0.0, le=2.0)
@@ -193,6 +200,11 @@ class AgentSpec(_Spec):
             del data["description"]
         if data["sticky_margin"] is None:
             del data["sticky_margin"]
+        if data["shot_order"] == "stable":
+            del data["shot_order"]
+        # Off, as agents recorded before lessons were shown; and moot without recall.
+        if data["lessons"] is False or self.kind != "dilu" or self.zero_shot:
+            del data["lessons"]
         llm = data.get("llm")
         if isinstance(llm, dict):
             for option in ("prompt_cache_mib", "flash_attn", "lora"):
@@ -241,7 +253,11 @@ class AgentSpec(_Spec):
             memory=memory,
             few_shot=0 if memory is None else self.shots,
             prompt=PromptStyle(
-                description=self.description, risk_facts=self.risk_facts, intention=self.intention
+                description=self.description,
+                risk_facts=self.risk_facts,
+                intention=self.intention,
+                shot_order=self.shot_order,
+                lessons=self.lessons,
             ),
             fast_path=fast_path,
             safety=GuardSpec(strict=self.safety == "strict") if self.safety else None,
