@@ -41,6 +41,7 @@ from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
+from dilu._io import atomic_write_text
 from dilu.build import build_agent
 from dilu.config import HighwaySetting
 from dilu.eval import AgentSpec, evaluate
@@ -72,9 +73,7 @@ class TracedTeacher:
 
         note = {"node": ray.get_runtime_context().get_node_id(), "pid": os.getpid()}
         # Written aside and renamed, so a reader never sees half a note.
-        path = Path(self.attempts, f"{uuid.uuid4().hex}.json")
-        path.with_suffix(".tmp").write_text(json.dumps(note))
-        path.with_suffix(".tmp").replace(path)
+        atomic_write_text(Path(self.attempts, f"{uuid.uuid4().hex}.json"), json.dumps(note))
         return build_agent(TEACHER)
 
 

@@ -9,13 +9,14 @@ from __future__ import annotations
 import contextlib
 import gzip
 import hashlib
+import json
 import logging
 import os
 import secrets
 import zlib
 from collections.abc import Iterator
 from pathlib import Path
-from typing import BinaryIO
+from typing import Any, BinaryIO
 
 logger = logging.getLogger(__name__)
 
@@ -23,6 +24,8 @@ __all__ = [
     "append_line",
     "atomic_path",
     "atomic_write",
+    "atomic_write_json",
+    "atomic_write_text",
     "fsync_dir",
     "fsync_file",
     "lock_exclusive",
@@ -77,13 +80,20 @@ def sha256_file(path: Path) -> str:
 
 
 @contextlib.contextmanager
-def atomic_path(path: Path) -> Iterator[Path]:
+def atomic_path(path: Path, *, keep_suffix: bool = False) -> Iterator[Path]:
     """A temporary path beside ``path``, for writers that take a file name.
 
     Whatever is written there replaces ``path`` atomically (flushed to disk first) when
     the block ends; on any error it is removed and ``path`` is left as it was.
+
+    Args:
+        path: the file to replace.
+        keep_suffix: end the temporary name in ``path``'s suffix too, for writers that
+            pick a format by it (`append_line` compresses a ``.gz`` path). Off by
+            default, so a reader listing ``*.json`` never sees a half-written file.
     """
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}")
+    name = f".{path.name}.tmp-{os.getpid()}-{secrets.token_hex(4)}"
+    tmp = path.with_name(name + (path.suffix if keep_suffix else ""))
     try:
         yield tmp
         fsync_file(tmp)
@@ -103,6 +113,17 @@ def atomic_write(path: Path) -> Iterator[BinaryIO]:
     """
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
         yield f
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Replace ``path`` atomically by ``text``, encoded as UTF-8."""
+    with atomic_write(path) as f:
+        f.write(text.encode("utf-8"))
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    """Replace ``path`` atomically by ``data`` as indented JSON (``str`` for other types)."""
+    atomic_write_text(path, json.dumps(data, indent=2, default=str) + "\n")
 
 
 def append_line(path: Path, line: str | bytes) -> None:

@@ -7,7 +7,6 @@ turns into objects, the same specs an evaluation config becomes.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -40,7 +39,6 @@ __all__ = [
     "prompt_style_of",
     "reasoning_style_of",
     "setting_of",
-    "write_json",
 ]
 
 
@@ -381,14 +379,3 @@ def guard_spec_of(args: argparse.Namespace) -> GuardSpec | None:
     from dilu.specs import GuardSpec
 
     return GuardSpec(strict=args.safety == "strict", reasoning=reasoning_style_of(args))
-
-
-def write_json(path: Path, data: Any) -> None:
-    """Write ``data`` as indented JSON, atomically (write aside, then rename)."""
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    with open(tmp, "w", encoding="utf-8") as f:
-        json.dump(data, f, indent=2, default=str)
-        f.write("\n")
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from dilu._io import append_line, atomic_write_json
 from dilu.cli.common import (
     add_fast_safe_arguments,
     add_llm_arguments,
@@ -27,7 +28,6 @@ from dilu.cli.common import (
     memory_spec_of,
     prompt_style_of,
     setting_of,
-    write_json,
 )
 from dilu.config import PROTOCOL_SEEDS
 from dilu.errors import ConfigError, LLMUnavailableError
@@ -132,64 +132,64 @@ def run(args: argparse.Namespace) -> int:
         "python": platform.python_version(),
         "versions": package_versions(),
     }
-    write_json(out / "config.json", config)
+    atomic_write_json(out / "config.json", config)
 
     summaries: list[dict[str, Any]] = []
     stopped: LLMUnavailableError | None = None
     env = HighwayEnvironment(setting, render=args.video)
     limit = args.max_steps or setting.decisions
+    decisions = out / "decisions.jsonl"
+    decisions.touch()  # marks a drive folder before its first decision
     try:
-        with open(out / "decisions.jsonl", "a", encoding="utf-8") as log:
-            for seed in args.seeds:
-                frames: list[np.ndarray] | None = [] if args.video else None
+        for seed in args.seeds:
+            frames: list[np.ndarray] | None = [] if args.video else None
 
-                def on_step(record: StepRecord, seed: int = seed) -> None:
-                    line = {"seed": seed, **record.model_dump(mode="json")}
-                    log.write(json.dumps(line) + "\n")
-                    log.flush()
-                    if not args.quiet:
-                        d = record.decision
-                        how = "memory" if d.path is DecisionPath.MEMORY else d.status.value
-                        veto = (
-                            f"  vetoed {d.proposed_action.name}"
-                            if d.vetoed and d.proposed_action is not None
-                            else ""
-                        )
-                        print(
-                            f"  seed {seed} step {record.step + 1:>2}/{limit} "
-                            f"{d.action.name:<10} ({how}) {d.latency_s:5.2f} s{veto}"
-                            f"{'  CRASH' if record.crashed else ''}",
-                            flush=True,
-                        )
-
-                try:
-                    result = agent.run_episode(
-                        env, seed, max_steps=args.max_steps, on_step=on_step, frames=frames
+            def on_step(record: StepRecord, seed: int = seed) -> None:
+                line = {"seed": seed, **record.model_dump(mode="json")}
+                append_line(decisions, json.dumps(line))
+                if not args.quiet:
+                    d = record.decision
+                    how = "memory" if d.path is DecisionPath.MEMORY else d.status.value
+                    veto = (
+                        f"  vetoed {d.proposed_action.name}"
+                        if d.vetoed and d.proposed_action is not None
+                        else ""
                     )
-                except LLMUnavailableError as exc:
-                    stopped = exc
-                    break
-                summary = _summary(result)
-                summaries.append(summary)
-                print(
-                    f"seed {seed}: success steps {result.success_steps}/{limit}, "
-                    f"{result.outcome.value}" + (f" ({result.error})" if result.error else ""),
-                    flush=True,
+                    print(
+                        f"  seed {seed} step {record.step + 1:>2}/{limit} "
+                        f"{d.action.name:<10} ({how}) {d.latency_s:5.2f} s{veto}"
+                        f"{'  CRASH' if record.crashed else ''}",
+                        flush=True,
+                    )
+
+            try:
+                result = agent.run_episode(
+                    env, seed, max_steps=args.max_steps, on_step=on_step, frames=frames
                 )
-                if frames:
-                    from dilu.eval.video import write_video
+            except LLMUnavailableError as exc:
+                stopped = exc
+                break
+            summary = _summary(result)
+            summaries.append(summary)
+            print(
+                f"seed {seed}: success steps {result.success_steps}/{limit}, "
+                f"{result.outcome.value}" + (f" ({result.error})" if result.error else ""),
+                flush=True,
+            )
+            if frames:
+                from dilu.eval.video import write_video
 
-                    path = write_video(
-                        frames, out / f"episode-{seed}.mp4", fps=setting.policy_frequency
-                    )
-                    print(f"  video: {path}")
+                path = write_video(
+                    frames, out / f"episode-{seed}.mp4", fps=setting.policy_frequency
+                )
+                print(f"  video: {path}")
     finally:
         env.close()
         llm.close()
     totals: dict[str, Any] = {"episodes": summaries, **_aggregate(summaries)}
     if stopped is not None:
         totals["stopped"] = str(stopped)
-    write_json(out / "summary.json", totals)
+    atomic_write_json(out / "summary.json", totals)
     if stopped is not None:
         print(f"the run stopped; what it recorded is in {out}")
         raise stopped

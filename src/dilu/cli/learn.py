@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
+from dilu._io import append_line, atomic_write_json
 from dilu.cli.common import (
     add_fast_safe_arguments,
     add_llm_arguments,
@@ -20,7 +21,6 @@ from dilu.cli.common import (
     prompt_style_of,
     reasoning_style_of,
     setting_of,
-    write_json,
 )
 from dilu.config import PROTOCOL_SEEDS
 from dilu.errors import ConfigError
@@ -347,10 +347,9 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     if (out / "config.json").exists():
         # A resumed run keeps the first start's configuration and logs each restart's.
-        with open(out / "restarts.jsonl", "a", encoding="utf-8") as f:
-            f.write(json.dumps(config) + "\n")
+        append_line(out / "restarts.jsonl", json.dumps(config))
     else:
-        write_json(out / "config.json", config)
+        atomic_write_json(out / "config.json", config)
 
     limit = args.max_steps or setting.decisions
     logged = {e.seed for e in read_learning_log(out)} & set(seeds)
@@ -411,7 +410,7 @@ def run(args: argparse.Namespace) -> int:
         "rejected_by_reason": report.rejected_by_reason(),
         "memory_size": report.episodes[-1].memory_size if report.episodes else len(memory),
     }
-    write_json(out / "summary.json", summary)
+    atomic_write_json(out / "summary.json", summary)
     if report.episodes:
         try:
             plot = plot_learning(report.episodes, out / "learning.png")

@@ -27,7 +27,7 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from dilu._io import append_line, read_lines
+from dilu._io import append_line, atomic_path, atomic_write_json, atomic_write_text, read_lines
 from dilu.errors import ConfigError
 from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
 
@@ -195,26 +195,23 @@ def compress_log(folder: Path) -> tuple[int, int]:
         raise ConfigError(f"{folder} holds no {LEGACY_EPISODES_FILE} to compress")
     if packed.exists():
         raise ConfigError(f"{folder} already holds {EPISODES_FILE}; nothing to compress")
-    tmp = folder / f".tmp-{os.getpid()}-{EPISODES_FILE}"  # still ends in .gz
-    tmp.unlink(missing_ok=True)
-    target = EpisodeLog(tmp)
-    target.messages_path = folder / MESSAGES_FILE
-    for number, line in enumerate(read_lines(plain), start=1):
-        try:
-            target.append(EpisodeRecord.model_validate_json(line))
-        except ValidationError:
-            tmp.unlink(missing_ok=True)
-            raise ConfigError(f"{plain}, line {number}, is not an episode record") from None
-    before = EpisodeLog(plain).load()
-    after = EpisodeLog(tmp)
-    after.messages_path = target.messages_path
-    if {k: r.model_dump() for k, r in after.load().items()} != {
-        k: r.model_dump() for k, r in before.items()
-    }:
-        tmp.unlink(missing_ok=True)
-        raise ConfigError(f"compressing {plain} would change its records; left as it is")
-    size = plain.stat().st_size
-    os.replace(tmp, packed)
+    # The temporary log ends in .gz too, so it is compressed as the real one is.
+    with atomic_path(packed, keep_suffix=True) as tmp:
+        target = EpisodeLog(tmp)
+        target.messages_path = folder / MESSAGES_FILE
+        for number, line in enumerate(read_lines(plain), start=1):
+            try:
+                target.append(EpisodeRecord.model_validate_json(line))
+            except ValidationError:
+                raise ConfigError(f"{plain}, line {number}, is not an episode record") from None
+        before = EpisodeLog(plain).load()
+        after = EpisodeLog(tmp)
+        after.messages_path = target.messages_path
+        if {k: r.model_dump() for k, r in after.load().items()} != {
+            k: r.model_dump() for k, r in before.items()
+        }:
+            raise ConfigError(f"compressing {plain} would change its records; left as it is")
+        size = plain.stat().st_size
     plain.unlink()
     return size, packed.stat().st_size
 
@@ -252,23 +249,24 @@ class RunDirectory:
 
     def write_config(self, resolved: dict[str, Any], source: Path | None) -> None:
         """Write the resolved config, and copy the config file as given."""
-        _write_json(self.root / "experiment.json", resolved)
+        atomic_write_json(self.root / "experiment.json", resolved)
         if source is not None:
             target = self.root / f"config{source.suffix.lower()}"
             if source.resolve() != target.resolve():
-                shutil.copyfile(source, target)
+                with atomic_path(target) as tmp:
+                    shutil.copyfile(source, tmp)
 
     def record_versions(self) -> list[str]:
         """Write versions.json on the first run; later, return how the versions changed."""
         current = environment_versions()
         path = self.root / "versions.json"
         if not path.exists():
-            _write_json(path, current)
+            atomic_write_json(path, current)
             return []
         try:
             first = json.loads(path.read_text(encoding="utf-8"))
         except ValueError:
-            _write_json(path, current)
+            atomic_write_json(path, current)
             return []
         before = first.get("packages", {}) if isinstance(first, dict) else {}
         changed = [
@@ -282,15 +280,5 @@ class RunDirectory:
 
     def write_report(self, report: EvaluationReport) -> None:
         """Write report.json and report.md."""
-        _write_text(self.root / "report.json", report.to_json())
-        _write_text(self.root / "report.md", report.to_markdown())
-
-
-def _write_json(path: Path, data: Any) -> None:
-    _write_text(path, json.dumps(data, indent=2, default=str) + "\n")
-
-
-def _write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text, encoding="utf-8")
-    os.replace(tmp, path)
+        atomic_write_text(self.root / "report.json", report.to_json())
+        atomic_write_text(self.root / "report.md", report.to_markdown())

@@ -16,6 +16,7 @@ from typing import Any
 import gymnasium
 import numpy as np
 
+from dilu._io import atomic_write_json
 from dilu.config import HighwaySetting, resolve_setting
 from dilu.envs.base import Environment
 from dilu.errors import ConfigError, MissingDependencyError
@@ -271,6 +272,6 @@ def train_rl(
         "timesteps": timesteps,
         "seed": seed,
     }
-    out.with_suffix(".json").write_text(json.dumps(meta, indent=2) + "\n", encoding="utf-8")
+    atomic_write_json(out.with_suffix(".json"), meta)
     env.close()
     return out

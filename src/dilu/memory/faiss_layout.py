@@ -25,7 +25,6 @@ manifest from the newest generation whose files check out, deleting nothing.
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import logging
@@ -41,7 +40,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
-from dilu._io import fsync_dir, fsync_file, lock_exclusive, sha256_file
+from dilu._io import atomic_write, fsync_dir, fsync_file, lock_exclusive, sha256_file
 from dilu.errors import MemoryCorruptError, MemoryStoreError
 from dilu.types import Experience, ExperienceKind
 
@@ -440,20 +439,10 @@ def _write_files(
 
 
 def _switch_manifest(root: Path, manifest: Manifest) -> None:
-    path = root / MANIFEST_NAME
-    tmp = root / f".{MANIFEST_NAME}.tmp-{secrets.token_hex(4)}"
-    try:
-        with open(tmp, "w", encoding="utf-8") as f:
-            f.write(manifest.model_dump_json(indent=2))
-            f.flush()
-            os.fsync(f.fileno())
+    with atomic_write(root / MANIFEST_NAME) as f:
+        f.write(manifest.model_dump_json(indent=2).encode("utf-8"))
+        f.flush()
         _checkpoint("manifest-written")
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(OSError):
-            tmp.unlink()
-        raise
-    fsync_dir(root)
 
 
 def _collect_garbage(root: Path, keep: set[str]) -> None:

@@ -20,6 +20,7 @@ from typing import Any, Literal, TypeVar
 
 from pydantic import ValidationError
 
+from dilu._io import read_lines
 from dilu.config import HighwaySetting, resolve_setting
 from dilu.errors import ConfigError, DiLuError
 from dilu.types import (
@@ -611,17 +612,13 @@ def _read_drive_steps(path: Path) -> dict[int, list[StepRecord]]:
     by_seed: dict[int, list[StepRecord]] = {}
     if not path.is_file():
         return by_seed
-    lines = path.read_text(encoding="utf-8").split("\n")
-    for number, line in enumerate(lines, start=1):
-        if not line.strip():
-            continue
+    # read_lines leaves out a last line cut short while the run was writing it.
+    for number, line in enumerate(read_lines(path), start=1):
         try:
             data = json.loads(line)
             seed = int(data.pop("seed"))
             step = StepRecord.model_validate(data)
         except (ValueError, KeyError, TypeError, ValidationError) as exc:
-            if number == len(lines):  # a last line cut short while the run was writing it
-                continue
             raise ConfigError(f"{path}, line {number}, is not a decision record: {exc}") from exc
         steps = by_seed.setdefault(seed, [])
         if step.step == 0 and steps:
