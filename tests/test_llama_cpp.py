@@ -273,8 +273,10 @@ def test_json_schema_constrains_the_answer(client: LlamaCppClient) -> None:
         _ask("Answer in JSON: which action?"), GenerationSettings(json_schema=schema, max_tokens=24)
     )
     assert json.loads(answer.text)["action"] in (1, 4)
-    with pytest.raises(ConfigError, match="not both"):
-        client.complete(_ask(), GenerationSettings(json_schema=schema, choices=["1"]))
+    with pytest.raises(ConfigError, match="not both"):  # settings that skipped their checks
+        client.complete(
+            _ask(), GenerationSettings.model_construct(json_schema=schema, choices=["1"])
+        )
 
 
 @needs_model
@@ -419,10 +421,12 @@ def test_prompt_longer_than_the_context_is_refused() -> None:
 def test_empty_messages_and_bad_settings_are_refused(client: LlamaCppClient) -> None:
     with pytest.raises(ConfigError, match="empty"):
         client.complete([])
+    # GenerationSettings refuses these when made; settings that skipped its checks
+    # (model_construct, model_copy(update=...)) are still refused before generating.
     with pytest.raises(ConfigError, match="max_tokens"):
-        client.complete(_ask(), GenerationSettings(max_tokens=0))
+        client.complete(_ask(), GenerationSettings.model_construct(max_tokens=0))
     with pytest.raises(ConfigError, match="temperature"):
-        client.complete(_ask(), GenerationSettings(temperature=-0.5))
+        client.complete(_ask(), GenerationSettings.model_construct(temperature=-0.5))
 
 
 @needs_model

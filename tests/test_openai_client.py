@@ -480,10 +480,12 @@ def test_bad_call_input_raises_config_error(server: FakeOpenAIServer) -> None:
         client.complete([])
     with pytest.raises(ConfigError, match=r"messages\[0\] is a dict"):
         client.complete([{"role": "user", "content": "hi"}])  # type: ignore[list-item]
+    # GenerationSettings refuses these when made; settings that skipped its checks
+    # (model_construct, model_copy(update=...)) are still refused before any request.
     with pytest.raises(ConfigError, match="choices is empty"):
-        client.complete(MESSAGES, GenerationSettings(choices=[]))
+        client.complete(MESSAGES, GenerationSettings.model_construct(choices=[]))
     with pytest.raises(ConfigError, match="max_tokens"):
-        client.complete(MESSAGES, GenerationSettings(max_tokens=0))
+        client.complete(MESSAGES, GenerationSettings.model_construct(max_tokens=0))
     assert server.chat_requests == []
 
 

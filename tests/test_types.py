@@ -1,8 +1,21 @@
-import pytest
+from typing import Any, get_args
 
-from dilu import Action, EpisodeOutcome, EpisodeResult, Experience, ExperienceKind, Provenance
+import pytest
+from pydantic import ValidationError
+
+from dilu import (
+    Action,
+    EpisodeOutcome,
+    EpisodeResult,
+    Experience,
+    ExperienceKind,
+    GenerationSettings,
+    Provenance,
+    Rejection,
+)
 from dilu.config import PROTOCOL_SEEDS, PROTOCOL_SPEED_LEVELS, SETTINGS, resolve_setting
 from dilu.errors import ConfigError, MissingDependencyError
+from dilu.reflect.base import RejectionReason
 
 
 def test_action_ids_match_highway_env():
@@ -50,3 +63,35 @@ def test_resolve_setting():
 def test_missing_dependency_names_the_extra():
     err = MissingDependencyError("llama-cpp-python", "llama", "The embedded model")
     assert "pip install 'dilu[llama]'" in str(err) and isinstance(err, ImportError)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"max_tokens": 0}, "max_tokens must be at least 1, got 0"),
+        ({"temperature": -0.5}, "temperature must be 0 or more, got -0.5"),
+        ({"temperature": float("nan")}, "temperature must be 0 or more"),
+        ({"choices": []}, "choices must be a non-empty list"),
+        ({"choices": ["1", ""]}, "choices must be a non-empty list of non-empty answers"),
+        ({"choices": ["1"], "json_schema": {"type": "object"}}, "either choices or json_schema"),
+    ],
+)
+def test_generation_settings_refuse_what_no_backend_can_do(
+    kwargs: dict[str, Any], message: str
+) -> None:
+    with pytest.raises(ValidationError, match=message):
+        GenerationSettings(**kwargs)
+
+
+def test_generation_settings_keep_what_is_valid() -> None:
+    assert GenerationSettings().max_tokens is None
+    s = GenerationSettings(max_tokens=1, temperature=0.0, stop=["\n"], choices=["0", "4"])
+    assert GenerationSettings.model_validate_json(s.model_dump_json()) == s
+    assert GenerationSettings(json_schema={"type": "object"}).choices is None
+
+
+def test_a_rejection_names_a_known_reason() -> None:
+    assert set(get_args(RejectionReason)) >= {"unparsed", "declined", "decode-fallback"}
+    assert Rejection(step=2, reason="teacher-unsafe").reason == "teacher-unsafe"
+    with pytest.raises(ValidationError, match="reason"):
+        Rejection(step=2, reason="looked-wrong")

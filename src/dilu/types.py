@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import enum
 import html
+import math
 import uuid
 from collections.abc import Sequence
 from datetime import datetime, timezone
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 __all__ = [
     "Action",
@@ -173,15 +174,21 @@ class Message(_Record):
 class GenerationSettings(_Record):
     """Per-call generation options; ``None`` means the client's own default.
 
+    Checked on creation: a value out of range, an empty ``choices`` list or both
+    ``choices`` and ``json_schema`` is refused with a `pydantic.ValidationError` that
+    names the field and says what it must be.
+
     Attributes:
-        max_tokens: most tokens to generate.
-        temperature: sampling temperature.
+        max_tokens: most tokens to generate, at least 1.
+        temperature: sampling temperature, 0 (greedy) or more.
         stop: strings that end generation.
-        choices: when set, the whole answer must be exactly one of these strings.
-            Backends that can constrain decoding (a llama.cpp grammar, vLLM guided
-            choice) enforce it; others receive it as an instruction only.
+        choices: when set, the whole answer must be exactly one of these strings
+            (at least one, none empty). Backends that can constrain decoding (a
+            llama.cpp grammar, vLLM guided choice) enforce it; others receive it as
+            an instruction only.
         json_schema: when set, ask for a JSON answer matching this schema
-            (structured output) where the backend supports it.
+            (structured output) where the backend supports it. Not together with
+            ``choices``.
     """
 
     max_tokens: int | None = None
@@ -189,6 +196,39 @@ class GenerationSettings(_Record):
     stop: list[str] | None = None
     choices: list[str] | None = None
     json_schema: dict[str, Any] | None = None
+
+    @field_validator("max_tokens")
+    @classmethod
+    def _at_least_one_token(cls, value: int | None) -> int | None:
+        if value is not None and value < 1:
+            raise ValueError(f"max_tokens must be at least 1, got {value}")
+        return value
+
+    @field_validator("temperature")
+    @classmethod
+    def _temperature_in_range(cls, value: float | None) -> float | None:
+        if value is not None and not (math.isfinite(value) and value >= 0):
+            raise ValueError(f"temperature must be 0 or more, got {value}")
+        return value
+
+    @field_validator("choices")
+    @classmethod
+    def _some_choices(cls, value: list[str] | None) -> list[str] | None:
+        if value is not None and (not value or not all(value)):
+            raise ValueError(
+                f"choices must be a non-empty list of non-empty answers, got {value!r}; "
+                "pass None for a free answer"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _choices_or_schema(self) -> GenerationSettings:
+        if self.choices is not None and self.json_schema is not None:
+            raise ValueError(
+                "set either choices or json_schema, not both: an answer cannot be one "
+                "of a few strings and a JSON object at once"
+            )
+        return self
 
 
 class Completion(_Record):

@@ -10,7 +10,7 @@ import re
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from dilu.reflect.base import Reflection, Rejection
+from dilu.reflect.base import Reflection, Rejection, RejectionReason
 from dilu.types import (
     DecisionPath,
     DecodeStatus,
@@ -113,7 +113,7 @@ class SuccessSampler(BaseModel):
         return result
 
 
-def _unusable(step: StepRecord, grounded: bool) -> tuple[str, str] | None:
+def _unusable(step: StepRecord, grounded: bool) -> tuple[RejectionReason, str] | None:
     decision = step.decision
     if decision.scenario is None:
         return "no-scenario", "the decision carries no scenario text to use as a memory key"
@@ -123,7 +123,7 @@ def _unusable(step: StepRecord, grounded: bool) -> tuple[str, str] | None:
         return "vetoed", f"a safety check replaced the LLM's action: {decision.veto_reason or ''}"
     if decision.status is not DecodeStatus.PARSED:
         return (
-            f"decode-{decision.status.value}",
+            "decode-reasked" if decision.status is DecodeStatus.REASKED else "decode-fallback",
             "the LLM's answer did not end with a valid decision line",
         )
     decision_line = list(_DECISION_LINE.finditer(decision.raw_text))

@@ -3,12 +3,36 @@
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Literal
 
 from pydantic import BaseModel, ConfigDict, Field
 
 from dilu.types import EpisodeResult, Experience
 
-__all__ = ["Rejection", "Reflection", "Reflector"]
+__all__ = ["Rejection", "RejectionReason", "Reflection", "Reflector"]
+
+RejectionReason = Literal[
+    # A reflector's correction (dilu.reflect).
+    "no-scenario",
+    "no-alternative",
+    "llm-error",
+    "unparsed",
+    "repeats-faulty-action",
+    "unavailable-action",
+    "inconsistent-answer",
+    "no-safe-action",
+    "teacher-unsafe",
+    # A success frame (dilu.learning.success; no-scenario too).
+    "not-llm",
+    "vetoed",
+    "decode-reasked",
+    "decode-fallback",
+    "no-reasoning",
+    "ungrounded",
+    # A reviewer declined it (dilu.learning.Learner's approve).
+    "declined",
+]
+"""Why a candidate memory was not stored (`Rejection.reason`)."""
 
 
 class Rejection(BaseModel):
@@ -16,8 +40,9 @@ class Rejection(BaseModel):
 
     Attributes:
         step: the decision the candidate was about.
-        reason: why it was rejected (machine-readable, e.g. ``unparsed``, ``unavailable-action``,
-            ``repeats-faulty-action``, ``teacher-unsafe``, ``declined``).
+        reason: why it was rejected, one of `RejectionReason` (e.g. ``unparsed``,
+            ``unavailable-action``, ``repeats-faulty-action``, ``teacher-unsafe``,
+            ``declined``).
         detail: human-readable detail.
         raw_text: the reflection text, if an LLM wrote one.
     """
@@ -25,7 +50,7 @@ class Rejection(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     step: int
-    reason: str
+    reason: RejectionReason
     detail: str = ""
     raw_text: str = ""
 

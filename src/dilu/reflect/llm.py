@@ -18,7 +18,7 @@ from pydantic import BaseModel, ConfigDict
 from dilu.decode import DECISION_PREFIX, FinalLineDecoder
 from dilu.errors import ConfigError, LLMError
 from dilu.llm.base import LLMClient
-from dilu.reflect.base import Reflection, Reflector, Rejection
+from dilu.reflect.base import Reflection, Reflector, Rejection, RejectionReason
 from dilu.reflect.blame import Judge, crash_step, select_blamed_steps
 from dilu.types import (
     Action,
@@ -343,7 +343,7 @@ class LLMReflector(Reflector):
         messages = self.messages(episode, step)
         settings = self._settings(allowed)
         texts: list[str] = []
-        problem = ("unparsed", "")
+        problem: tuple[RejectionReason, str] = ("unparsed", "")
         for attempt in range(1 + self.max_reasks):
             try:
                 completion = self.llm.complete(messages, settings)
@@ -388,7 +388,7 @@ class LLMReflector(Reflector):
         }
         return self.generation.model_copy(update={"json_schema": schema})
 
-    def _check(self, text: str, step: StepRecord) -> ReflectionAnswer | tuple[str, str]:
+    def _check(self, text: str, step: StepRecord) -> ReflectionAnswer | tuple[RejectionReason, str]:
         try:
             answer = parse_reflection(text)
         except ValueError as exc:
