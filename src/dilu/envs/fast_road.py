@@ -11,7 +11,7 @@ that work is spent on vehicles that are far away.
 could possibly pass the original test (with a margin of `_MARGIN` metres for rounding),
 and runs the original per-vehicle code on just those, in the original order. Vehicles
 it skips are ones the original would have skipped too, so neighbours, collisions and
-therefore every trajectory are the same, bit for bit (`tests/test_fast_road.py`
+therefore every trajectory are the same, bit for bit (`tests/envs/test_fast_road.py`
 compares whole episodes). Anything it does not know (curved lanes, connected-lane
 search, road objects, vehicle classes with their own collision code, another
 highway-env version) runs the original code.

@@ -50,7 +50,7 @@ from dilu.types import (
     VehicleState,
 )
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class EchoExplainer(ObservedDecisionExplainer):

@@ -3,6 +3,7 @@ from __future__ import annotations
 import gzip
 import json
 import threading
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -27,7 +28,6 @@ from dilu.eval.output import EpisodeLog
 from dilu.policy import ConstantPolicy, Policy
 from dilu.testing import TinyEnvironment
 from dilu.types import Action, Decision, EpisodeOutcome, Scene
-from eval_fixtures import make_memory
 
 # The real highway-env, with highway-fast-v0's own light traffic, so a step takes ms.
 FAST = HighwaySetting(
@@ -46,7 +46,9 @@ REPLIES = ["Slow down.\nFinal decision: 4", "Keep on.\nFinal decision: 1"]
 
 
 @pytest.fixture(scope="module")
-def scripted(tmp_path_factory: pytest.TempPathFactory) -> AgentSpec:
+def scripted(
+    tmp_path_factory: pytest.TempPathFactory, make_memory: Callable[..., Path]
+) -> AgentSpec:
     """A scripted DiLu agent that recalls from a saved store."""
     memory = make_memory(tmp_path_factory.mktemp("memory") / "store")
     return AgentSpec(

@@ -44,7 +44,7 @@ from dilu.types import (
     StepRecord,
 )
 
-SRC = Path(__file__).resolve().parents[1] / "src"
+SRC = Path(__file__).resolve().parents[2] / "src"
 
 # A light highway: few vehicles and a coarse simulation keep each step cheap, while
 # the road, the ego and the collisions are highway-env's own.

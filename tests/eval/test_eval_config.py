@@ -20,7 +20,7 @@ from dilu.llm.specs import EmbeddedLLMSpec, ScriptedLLMSpec
 from dilu.policy import ConstantPolicy
 from dilu.types import Action, ExperienceKind
 
-CONFIGS = Path(__file__).resolve().parents[1] / "configs"
+CONFIGS = Path(__file__).resolve().parents[2] / "configs"
 SCRIPTED = {"kind": "scripted", "replies": ["Final decision: 1"]}
 
 

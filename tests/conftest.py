@@ -1,8 +1,11 @@
-"""Shared helpers of the evaluation tests: a small saved memory store."""
+"""Fixtures shared by the tests of several packages."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
+
+import pytest
 
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.testing import TinyEnvironment
@@ -11,8 +14,7 @@ from dilu.types import Action, Experience, ExperienceKind, Provenance
 KINDS = (ExperienceKind.SEED, ExperienceKind.SUCCESS, ExperienceKind.CORRECTION)
 
 
-def make_memory(path: Path, count: int = 6) -> Path:
-    """Save a store of ``count`` experiences (kinds seed, success, correction in turn)."""
+def _save_memory(path: Path, count: int = 6) -> Path:
     store = FaissMemoryStore(path=path)
     env = TinyEnvironment()
     experiences = []
@@ -32,3 +34,13 @@ def make_memory(path: Path, count: int = 6) -> Path:
     store.add(experiences)
     store.save()
     return path
+
+
+@pytest.fixture(scope="session")
+def make_memory() -> Callable[..., Path]:
+    """Save a small store at a path: ``make_memory(path, count=6)`` returns the path.
+
+    Its ``count`` experiences take the kinds seed, success and correction in turn, and
+    alternate IDLE and SLOWER, each with a scene of the tiny environment.
+    """
+    return _save_memory

@@ -1,5 +1,6 @@
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -10,11 +11,10 @@ from dilu.errors import ConfigError
 from dilu.eval import AgentSpec, ScriptedLLMSpec, memory_subset
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.types import ExperienceKind
-from eval_fixtures import make_memory
 
 
 @pytest.fixture()
-def store_dir(tmp_path: Path) -> Path:
+def store_dir(tmp_path: Path, make_memory: Callable[..., Path]) -> Path:
     return make_memory(tmp_path / "store", count=6)
 
 

@@ -8,7 +8,7 @@ import pytest
 from dilu.cli import main
 from dilu.eval.output import EpisodeLog
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 @pytest.mark.slow
