@@ -15,7 +15,7 @@ the live cache only (``prompt_cache_mib=0``), and no reuse at all, to show what 
 saves.
 
 Run (one process, background; minutes per episode on a busy 2-core machine):
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/decision_latency.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.decision_latency \
         --out /tmp/logs/decision_latency.json > /tmp/logs/decision_latency.log 2>&1
 """
 
@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.model_choice import SETTING, teacher_experiences
 from dilu.agent import DriverAgent
 from dilu.decode import FinalLineDecoder
 from dilu.envs.highway import HighwayEnvironment
@@ -45,9 +46,6 @@ from dilu.prompt import PromptStyle
 from dilu.safety import SafetyGuard
 from dilu.teacher import TeacherDriver
 from dilu.types import Completion, GenerationSettings, Message, Scene, StepRecord
-
-sys.path.insert(0, str(Path(__file__).parent))
-from model_choice import SETTING, teacher_experiences  # noqa: E402
 
 EPISODE_SEEDS = (300, 301, 302, 303, 304, 305, 306, 307)
 

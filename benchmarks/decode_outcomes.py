@@ -6,7 +6,7 @@ made (path ``llm``); rule, fast-path and baseline decisions are left out. Prints
 source and agent, then the total, with the fallback rate the embedded-LLM issue bounds
 (under 1 % over at least 200 decisions).
 
-    PYTHONPATH=src python benchmarks/decode_outcomes.py results/protocol results/learning/out \
+    PYTHONPATH=src python -m benchmarks.decode_outcomes results/protocol results/learning/out \
         [--agents dilu-0shot dilu-3shot]
 """
 

@@ -8,7 +8,7 @@ action (hit@k) and when the recalled experiences' majority action is it (vote@k)
 "Random" recalls k memories at random, to show what chance gives.
 
 Run:
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/embedder_recall.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.embedder_recall \
         --out /tmp/logs/memory_embedder_recall.json \
         --scenes-cache /tmp/logs/memory_recall_scenes.jsonl
 

@@ -12,8 +12,8 @@ evaluation's episode log (``results/protocol/episodes.jsonl.gz``) with the fast 
 and checks that every recorded action and ego speed comes out the same.
 
 Run (about 0.5 s per step pair on a 2-core machine):
-    PYTHONPATH=src python benchmarks/env_step.py --seeds 500-504 > /tmp/logs/env_step.log
-    PYTHONPATH=src python benchmarks/env_step.py --replay results/protocol/episodes.jsonl.gz
+    PYTHONPATH=src python -m benchmarks.env_step --seeds 500-504 > /tmp/logs/env_step.log
+    PYTHONPATH=src python -m benchmarks.env_step --replay results/protocol/episodes.jsonl.gz
 """
 
 from __future__ import annotations

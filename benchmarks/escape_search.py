@@ -14,23 +14,19 @@ Prints, per setting and seed, ``unavoidable (every branch crashed within k decis
 ``escapable``, with the number of decisions simulated, then the bound per setting.
 
 Run (seconds per escapable seed, up to minutes for an unavoidable one):
-    PYTHONPATH=src python benchmarks/escape_search.py --seeds protocol --depth 5
+    PYTHONPATH=src python -m benchmarks.escape_search --seeds protocol --depth 5
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
-import sys
-from pathlib import Path
 
+from benchmarks.teacher_success import parse_seeds
 from dilu.config import SETTINGS
 from dilu.envs.highway import HighwayEnvironment
 from dilu.teacher import TeacherDriver
 from dilu.types import Action, Scene
-
-sys.path.insert(0, str(Path(__file__).parent))
-from teacher_success import parse_seeds  # noqa: E402
 
 
 class Search:

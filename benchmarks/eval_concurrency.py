@@ -19,7 +19,7 @@ The environment is real highway-env on ``highway-fast-v0`` with the fast variant
 own traffic (20 vehicles, 5 Hz simulation) and 4 lanes at density 2; episodes stop
 after ``--max-steps`` decisions (default 5) so the sequential run takes about 80 s.
 
-    PYTHONPATH=src python benchmarks/eval_concurrency.py [--episodes 16] [--max-steps 5]
+    PYTHONPATH=src python -m benchmarks.eval_concurrency [--episodes 16] [--max-steps 5]
 """
 
 from __future__ import annotations

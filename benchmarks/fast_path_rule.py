@@ -11,9 +11,9 @@ frame of teacher episodes on other seeds, in growing prefixes (``--sizes``, in
 episodes): how much experience the strict default rule needs before it fires often.
 
 Run (minutes; no model needed):
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/fast_path_rule.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.fast_path_rule \
         --memory results/learning/memory --seeds 600-619
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/fast_path_rule.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.fast_path_rule \
         --teacher-memory-seeds 700-759 --sizes 10 30 60 --seeds 600-619
 """
 
@@ -25,6 +25,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from benchmarks.model_choice import teacher_scenes
+from benchmarks.teacher_success import parse_seeds
 from dilu.config import PROTOCOL_SEEDS
 from dilu.describe.highway import HighwayDescriptor
 from dilu.fast_path import FastPath
@@ -32,10 +34,6 @@ from dilu.memory.base import MemoryStore
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.teacher import TeacherDriver
 from dilu.types import Action, Experience, ExperienceKind, Provenance, Scene
-
-sys.path.insert(0, str(Path(__file__).parent))
-from model_choice import teacher_scenes  # noqa: E402
-from teacher_success import parse_seeds  # noqa: E402
 
 SCORES = (0.8, 0.85, 0.9, 0.93, 0.95, 0.97)
 AGREES = (1, 2, 3)

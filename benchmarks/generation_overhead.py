@@ -8,7 +8,7 @@ cost of evaluating a batch of k tokens after the prompt, with the logits of ever
 and with the last token's only.
 
 Run:
-    PYTHONPATH=src python benchmarks/generation_overhead.py
+    PYTHONPATH=src python -m benchmarks.generation_overhead
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ Prints, per setting and proposer, the success rate, the success steps quartiles,
 vetoes per decision and the first decision index of each crash.
 
 Run (about 5 s per episode on a 2-core machine):
-    PYTHONPATH=src python benchmarks/guard_stress.py > /tmp/logs/guard_stress.log
+    PYTHONPATH=src python -m benchmarks.guard_stress > /tmp/logs/guard_stress.log
 """
 
 from __future__ import annotations
@@ -20,18 +20,14 @@ from __future__ import annotations
 import argparse
 import random
 import statistics
-import sys
 from collections.abc import Callable
-from pathlib import Path
 
+from benchmarks.teacher_success import parse_seeds
 from dilu.config import SETTINGS
 from dilu.envs.highway import HighwayEnvironment
 from dilu.safety import SafetyGuard
 from dilu.teacher import TeacherDriver
 from dilu.types import Action, Scene
-
-sys.path.insert(0, str(Path(__file__).parent))
-from teacher_success import parse_seeds  # noqa: E402
 
 Proposer = Callable[[Scene], Action]
 

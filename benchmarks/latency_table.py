@@ -7,7 +7,7 @@ p95 for the whole decision), and, where the file has them, how many choices were
 teacher's and how many passed the safety guard's test.
 
 Run:
-    python benchmarks/latency_table.py results/latency/*.json
+    python -m benchmarks.latency_table results/latency/*.json
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ The check is the one `SuccessSampler(grounded=True)` applies before storing a su
 memory (`dilu.learning.success.absent_vehicles`); this script applies it to a store written
 earlier, per experience kind.
 
-    PYTHONPATH=src .venv/bin/python benchmarks/memory_grounding.py results/learning/memory
+    PYTHONPATH=src .venv/bin/python -m benchmarks.memory_grounding results/learning/memory
 """
 
 from __future__ import annotations

@@ -15,7 +15,7 @@ measured in a fresh process that only opens the store (checksums verified; the
 time excludes importing Python packages).
 
 Run (about 10 minutes for all sizes on 2 cores, 6 GB of memory at 1e6):
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/memory_scale.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.memory_scale \
         --sizes 1000,100000,1000000 --out /tmp/logs/memory_scale.json
 """
 
@@ -91,7 +91,7 @@ LOADER = r"""
 import json, sys, time
 from dilu.memory.faiss_store import FaissMemoryStore
 sys.path.insert(0, sys.argv[2])
-from memory_scale import TableEmbedder
+from benchmarks.memory_scale import TableEmbedder
 import numpy as np
 t, cpu = time.perf_counter(), time.process_time()
 store = FaissMemoryStore.open(sys.argv[1], TableEmbedder(np.zeros((1, 384), np.float32)))
@@ -167,9 +167,9 @@ def run(
     build_rss = rss_mb()
     disk = store.stats().disk_bytes
     del store, vectors
-    here = str(Path(__file__).resolve().parent)
+    repo = str(Path(__file__).resolve().parents[1])  # the folder that holds the package
     out = subprocess.run(
-        [sys.executable, "-c", LOADER, str(path), here], capture_output=True, text=True, check=True
+        [sys.executable, "-c", LOADER, str(path), repo], capture_output=True, text=True, check=True
     )
     loaded = json.loads(out.stdout.strip().splitlines()[-1])
     assert loaded["count"] == n

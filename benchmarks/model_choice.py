@@ -15,7 +15,7 @@ matches the teacher's; how often the teacher judges it plainly unsafe
 the same scenes give the floor.
 
 Run (one process; about 30 s per decision per model on a busy 2-core machine):
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/model_choice.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.model_choice \
         --threads 1 --out /tmp/logs/model_choice.json > /tmp/logs/model_choice.log 2>&1
 """
 

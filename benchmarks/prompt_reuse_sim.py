@@ -8,7 +8,7 @@ share of decisions whose prompt shares 0, 1, 2, ... leading examples with one of
 Episodes of one setting follow each other, as in one `dilu eval` worker.
 
 Run:
-    PYTHONPATH=src python benchmarks/prompt_reuse_sim.py results/protocol --agent dilu-3shot \\
+    PYTHONPATH=src python -m benchmarks.prompt_reuse_sim results/protocol --agent dilu-3shot \\
         --memory results/learning/memory
 """
 

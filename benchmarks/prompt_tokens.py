@@ -6,7 +6,7 @@ and counted with the embedded model's tokenizer. Prints the median tokens of the
 system text, of a question and of an example answer (each counted as a one-message
 prompt, so with the chat template's few tokens of framing), and of the whole prompt.
 
-    PYTHONPATH=src .venv/bin/python benchmarks/prompt_tokens.py \
+    PYTHONPATH=src .venv/bin/python -m benchmarks.prompt_tokens \
         --memory results/learning/memory --seeds 400-404
 """
 
@@ -17,15 +17,13 @@ import statistics
 import sys
 from pathlib import Path
 
+from benchmarks.model_choice import teacher_scenes
+from benchmarks.teacher_success import parse_seeds
 from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS
 from dilu.llm.llama_cpp import LlamaCppClient
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.prompt import PromptStyle
-
-sys.path.insert(0, str(Path(__file__).parent))
-from model_choice import teacher_scenes  # noqa: E402
-from teacher_success import parse_seeds  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -10,7 +10,7 @@ LLM's cache of the previous prompt does not hold) and how much similarity that c
 over the examples of the nearest ones' score minus the chosen ones').
 
 Run:
-    PYTHONPATH=src python benchmarks/sticky_shots.py --seeds 400-411 \\
+    PYTHONPATH=src python -m benchmarks.sticky_shots --seeds 400-411 \\
         --memory-cache /tmp/logs/teacher_memory_compact75.jsonl --reasoning compact
 """
 
@@ -22,16 +22,14 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+from benchmarks.model_choice import SETTING, teacher_experiences
+from benchmarks.teacher_success import parse_seeds
 from dilu.agent import sticky_shots
 from dilu.describe.highway import HighwayDescriptor
 from dilu.envs.highway import HighwayEnvironment
 from dilu.memory.embedders import SceneEmbedder
 from dilu.memory.faiss_store import FaissMemoryStore
 from dilu.teacher import TeacherDriver
-
-sys.path.insert(0, str(Path(__file__).parent))
-from model_choice import SETTING, teacher_experiences  # noqa: E402
-from teacher_success import parse_seeds  # noqa: E402
 
 MARGINS = (0.0, 0.01, 0.02, 0.03, 0.05, 0.1)
 

@@ -4,7 +4,7 @@ Defaults are the protocol: highway-v0, the 17 protocol seeds, the paper's three
 settings, the protocol's nine speed levels. Tune on other seeds (``--seeds 0-59``),
 never on these.
 
-    PYTHONPATH=src nice -n 10 .venv/bin/python benchmarks/teacher_success.py \
+    PYTHONPATH=src nice -n 10 .venv/bin/python -m benchmarks.teacher_success \
         --out /tmp/logs/teacher_success > /tmp/logs/teacher_success.log 2>&1
 """
 
@@ -41,7 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", default="protocol", help="protocol, 0-59 or 1,2,3")
     parser.add_argument("--env-id", default="highway-v0", choices=["highway-v0", "highway-fast-v0"])
     parser.add_argument("--agents", nargs="+", default=list(AGENTS), choices=list(AGENTS))
-    parser.add_argument("--out", default=None, help="an evaluation folder for the records (resumable)")
+    parser.add_argument(
+        "--out", default=None, help="an evaluation folder for the records (resumable)"
+    )
     args = parser.parse_args(argv)
     seeds = parse_seeds(args.seeds)
     started = time.perf_counter()

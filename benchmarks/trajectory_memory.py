@@ -19,8 +19,8 @@ the always-IDLE and teacher baselines, and the report is written as markdown:
 Evaluation is resumable: rerun the same command to continue.
 
 Usage:
-    PYTHONPATH=src python benchmarks/trajectory_memory.py --driver recall
-    PYTHONPATH=src python benchmarks/trajectory_memory.py --driver llm --seeds 4
+    PYTHONPATH=src python -m benchmarks.trajectory_memory --driver recall
+    PYTHONPATH=src python -m benchmarks.trajectory_memory --driver llm --seeds 4
 """
 
 from __future__ import annotations
