@@ -1,5 +1,6 @@
 """The public API is a visible decision: renaming or removing a name must change this test."""
 
+import inspect
 import subprocess
 import sys
 
@@ -8,7 +9,6 @@ import dilu
 EXPECTED = {
     "Action",
     "ActionDecoder",
-    "ActionParseError",
     "Completion",
     "ConfigError",
     "ConstantPolicy",
@@ -26,6 +26,7 @@ EXPECTED = {
     "Experience",
     "ExperienceKind",
     "FaissMemoryStore",
+    "FastPath",
     "FinalLineDecoder",
     "GenerationSettings",
     "HighwayDescriptor",
@@ -33,6 +34,7 @@ EXPECTED = {
     "HighwaySetting",
     "LLMClient",
     "LLMError",
+    "Learner",
     "LlamaCppClient",
     "MemoryStore",
     "MemoryStoreError",
@@ -47,13 +49,16 @@ EXPECTED = {
     "Reflector",
     "Rejection",
     "SETTINGS",
+    "SafetyGuard",
     "ScenarioText",
     "Scene",
     "SimulatorError",
     "StepOutcome",
     "StepRecord",
+    "TeacherDriver",
     "VehicleState",
     "__version__",
+    "evaluate",
     "resolve_setting",
     "run_episode",
 }
@@ -62,6 +67,31 @@ EXPECTED = {
 def test_all_is_locked():
     assert set(dilu.__all__) == EXPECTED
     assert len(dilu.__all__) == len(set(dilu.__all__))
+
+
+def test_every_public_attribute_is_exported():
+    """Nothing public hides outside __all__: only dilu's own submodules are left out."""
+    import dilu.eval  # noqa: F401 - loaded submodules become attributes too
+
+    stray = [
+        name
+        for name, value in vars(dilu).items()
+        if not name.startswith("_")
+        and name not in dilu.__all__
+        and not (inspect.ismodule(value) and value.__name__.startswith("dilu."))
+    ]
+    assert stray == []
+
+
+def test_the_headline_features_are_the_library_s_own():
+    from dilu.eval import evaluate
+    from dilu.fast_path import FastPath
+    from dilu.learning import Learner
+    from dilu.safety import SafetyGuard
+    from dilu.teacher import TeacherDriver
+
+    assert (dilu.Learner, dilu.evaluate, dilu.TeacherDriver) == (Learner, evaluate, TeacherDriver)
+    assert (dilu.SafetyGuard, dilu.FastPath) == (SafetyGuard, FastPath)
 
 
 def test_every_name_resolves():
@@ -74,7 +104,8 @@ def test_every_name_resolves():
 def test_import_is_light():
     code = (
         "import sys, dilu; heavy = [m for m in ('torch', 'sentence_transformers', 'llama_cpp', "
-        "'highway_env', 'faiss', 'chromadb', 'ray') if m in sys.modules]; print(heavy)"
+        "'highway_env', 'faiss', 'chromadb', 'ray', 'dilu.eval', 'dilu.learning', "
+        "'dilu.teacher') if m in sys.modules]; print(heavy)"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == "[]"

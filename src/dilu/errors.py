@@ -6,7 +6,6 @@ Hierarchy::
     ├── ConfigError              a setting, argument or file is invalid (also a ValueError)
     ├── MissingDependencyError   an optional extra is not installed (also an ImportError)
     ├── SimulatorError           the environment failed or was used out of order
-    ├── ActionParseError         LLM text names no valid action (carries the raw text)
     ├── LLMError                 an LLM backend failed
     │   ├── LLMConnectionError   the server could not be reached
     │   ├── LLMTimeoutError      no answer in time, after retries
@@ -26,7 +25,6 @@ Every message says what was wrong and what to do about it. No message contains a
 from __future__ import annotations
 
 __all__ = [
-    "ActionParseError",
     "ConfigError",
     "DiLuError",
     "LLMAuthError",
@@ -68,18 +66,6 @@ class MissingDependencyError(DiLuError, ImportError):
 
 class SimulatorError(DiLuError):
     """The simulator failed, or the environment was used out of order."""
-
-
-class ActionParseError(DiLuError):
-    """LLM text that names no valid, available action.
-
-    Attributes:
-        raw_text: the text that failed to parse.
-    """
-
-    def __init__(self, message: str, raw_text: str) -> None:
-        self.raw_text = raw_text
-        super().__init__(message)
 
 
 class LLMError(DiLuError):
