@@ -101,3 +101,27 @@ def test_bad_input_is_refused(tmp_path, samples):
         read_samples(tmp_path / "bad", "train")
     with pytest.raises(ConfigError, match="no validation split"):
         read_samples(tmp_path / "bad", "validation")
+
+
+def test_a_student_can_drive_while_the_expert_labels_dagger():
+    from dilu.policy import ConstantPolicy
+    from dilu.types import Action
+
+    with HighwayEnvironment("lane-4-density-2") as env:
+        out = list(
+            expert_samples(
+                _agent(),
+                TeacherDriver(),
+                TeacherDriver(reasoning="brief"),
+                env,
+                [3002],
+                source="dagger",
+                max_steps=6,
+                driver=ConstantPolicy(Action.SLOWER),
+            )
+        )
+        scene = env.reset(3002)
+    speeds = [float(s.messages[-1].content.split(", ")[1].split(" ")[0]) for s in out]
+    assert speeds == sorted(speeds, reverse=True) and speeds[0] > speeds[-1]
+    assert any(s.action is not Action.SLOWER for s in out)  # the labels are the teacher's
+    assert out[0].available == sorted(scene.available_actions)

@@ -90,6 +90,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ds.add_argument(
         "--base", default="smollm2-135m", help="the student model the questions are for"
     )
+    ds.add_argument(
+        "--student-lora",
+        default=None,
+        metavar="ADAPTER",
+        help="let the student (--base with this adapter) drive while the expert labels each "
+        "scene it reaches (DAgger): the scenes its own mistakes lead to",
+    )
     ds.set_defaults(func=_dataset)
 
     tr = actions.add_parser("train", help="fine-tune a packaged model (LoRA) on a dataset")
@@ -152,14 +159,21 @@ def _dataset(args: argparse.Namespace) -> int:
         raise ConfigError(f"{args.out} already holds a dataset; pass a new folder")
     memories = [FaissMemoryStore.open(m) for m in args.memory]
     recall = memories[0] if memories and args.few_shot else None
+    style = PromptStyle(description=args.description, risk_facts=args.description == "brief")
     # The student's client: it formats nothing here and loads its model only when asked.
     agent = DriverAgent(
-        LlamaCppClient(args.base, preload=False),
-        recall,
-        few_shot=args.few_shot,
-        prompt=PromptStyle(description=args.description, risk_facts=args.description == "brief"),
+        LlamaCppClient(args.base, preload=False), recall, few_shot=args.few_shot, prompt=style
     )
     explainer = TeacherDriver(reasoning=args.answer)
+    student: Policy | None = None
+    if args.student_lora is not None:
+        student = DriverAgent(
+            LlamaCppClient(args.base, lora=args.student_lora, max_tokens=64),
+            None,
+            few_shot=0,
+            prompt=style,
+            name="student",
+        )
     settings = args.setting or ["lane-4-density-2"]
 
     def samples() -> Iterator[DistillSample]:
@@ -184,8 +198,9 @@ def _dataset(args: argparse.Namespace) -> int:
                         explainer,
                         env,
                         episodes,
-                        source=args.expert,
+                        source=args.expert if student is None else f"{args.expert}-dagger",
                         explore=args.explore,
+                        driver=student,
                         max_steps=args.max_steps,
                         progress=lambda done, total: bar.advance(),
                     )
@@ -202,6 +217,7 @@ def _dataset(args: argparse.Namespace) -> int:
         "description": args.description,
         "answer": args.answer,
         "explore": args.explore,
+        "student_lora": args.student_lora,
     }
     report = write_dataset(args.out, samples(), held, recipe=recipe)
     for split, info in report.splits.items():

@@ -182,14 +182,18 @@ def expert_samples(
     explore_seed: int = 0,
     max_steps: int | None = None,
     progress: ProgressCallback | None = None,
+    driver: Policy | None = None,
 ) -> Iterator[DistillSample]:
-    """Samples from ``expert`` driving ``env``: the agent's prompt, the expert's answer.
+    """Samples from episodes of ``env``: the agent's prompt, the expert's answer.
 
     Each visited scene becomes a sample whose prompt is ``agent.prompt(scene)`` and
-    whose answer is ``explainer``'s reasoning for the expert's action. With
-    ``explore`` > 0 the car sometimes takes a random available action instead of the
-    expert's (the sample still teaches the expert's), so the data also covers the
-    scenes a student reaches after its own mistakes.
+    whose answer is ``explainer``'s reasoning for the expert's action. The car is
+    driven by ``driver`` (default: the expert itself). A trained student as
+    ``driver`` gives DAgger's data: the scenes the student's own decisions lead to,
+    each labelled with what the expert would do there, which is what a student
+    trained on the expert's scenes alone never sees. With ``explore`` > 0 the car
+    sometimes takes a random available action instead (the sample still teaches the
+    expert's), so the data also covers the scenes after a mistake.
 
     Args:
         agent: the agent whose questions the samples ask (descriptor, prompt, memory).
@@ -202,6 +206,7 @@ def expert_samples(
         explore_seed: seeds the exploration draws.
         max_steps: stop each episode after this many decisions.
         progress: called with (episodes done, episodes in all) after each episode.
+        driver: the policy whose actions the car takes; ``None``: the expert's.
     """
     if not 0.0 <= explore < 1.0:
         raise ConfigError(f"explore must be a probability below 1, got {explore}")
@@ -212,6 +217,8 @@ def expert_samples(
         scene: Scene = env.reset(seed)
         agent.reset()
         expert.reset()
+        if driver is not None:
+            driver.reset()
         step = 0
         while limit is None or step < limit:
             action = expert.decide(scene).action
@@ -226,7 +233,7 @@ def expert_samples(
                 step=step,
                 setting=env.setting_name,
             )
-            taken = action
+            taken = action if driver is None else driver.decide(scene).action
             if explore and rng.random() < explore:
                 taken = rng.choice(sorted(scene.available_actions))
             outcome = env.step(taken)
