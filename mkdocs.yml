@@ -58,6 +58,7 @@ nav:
       - Memory from trajectories: trajectories.md
       - The teacher: teacher.md
       - The browser view: view.md
+      - Distillation (System I): distill.md
   - Examples: examples.md
   - Command line: cli.md
   - Evaluation:

@@ -103,11 +103,12 @@ def main(argv=None):
     ap.add_argument("--few-shot", type=int, default=3)
     ap.add_argument("--max-tokens", type=int, default=None, help="default: the client's")
     ap.add_argument("--model", default=None, help="GGUF path or packaged model name")
+    ap.add_argument("--lora", default=None, help="a GGUF LoRA adapter (dilu distill export)")
     ap.add_argument("--threads", type=int, default=None, help="llama.cpp threads (default: all)")
     ap.add_argument("--replay", type=int, default=20, help="prompts replayed per cache variant")
     ap.add_argument(
         "--description",
-        choices=("full", "compact"),
+        choices=("full", "compact", "brief"),
         default="full",
         help="scene description style (dilu.prompt.PromptStyle)",
     )
@@ -147,7 +148,7 @@ def main(argv=None):
     memory = FaissMemoryStore(embedder=embedder)
     memory.add(experiences)
     embedder.seconds.clear()
-    kwargs = {"model": args.model, "n_threads": args.threads, "preload": True}
+    kwargs = {"model": args.model, "n_threads": args.threads, "preload": True, "lora": args.lora}
     if args.prompt_cache_mib is not None:
         kwargs["prompt_cache_mib"] = args.prompt_cache_mib
     if args.flash_attn:
