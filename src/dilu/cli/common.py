@@ -15,7 +15,7 @@ from pydantic import ValidationError
 
 from dilu.config import DEFAULT_INTENTION, SETTINGS, HighwaySetting, resolve_setting
 from dilu.errors import ConfigError
-from dilu.llm.models import DEFAULT_MODEL, PACKAGED_MODELS
+from dilu.llm.models import DEFAULT_MODEL, DISTILLED_MODELS, PACKAGED_MODELS
 
 if TYPE_CHECKING:
     from dilu.fast_path import FastPath
@@ -94,9 +94,11 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--model-path",
         default=None,
-        help="the embedded model: a GGUF file or a packaged model name "
+        help="the embedded model: a GGUF file, a packaged model name "
         f"({DEFAULT_MODEL}, the default; "
-        f"{', '.join(n for n in PACKAGED_MODELS if n != DEFAULT_MODEL)})",
+        f"{', '.join(n for n in PACKAGED_MODELS if n != DEFAULT_MODEL)}) or a distilled one "
+        f"({', '.join(DISTILLED_MODELS) or 'none shipped'}: base model and adapter; ask it "
+        "with --description brief --few-shot 0, as it was trained)",
     )
     g.add_argument(
         "--lora",

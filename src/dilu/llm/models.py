@@ -19,6 +19,7 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
+from typing import Any
 
 from dilu._io import atomic_path, atomic_write, sha256_file
 from dilu.errors import MissingDependencyError, ModelFileError
@@ -383,7 +384,20 @@ class DistilledModel:
             ModelFileError: the base model's package is missing or an adapter file is damaged.
         """
         adapter = Path(__file__).with_name("adapters") / self.adapter
-        return packaged_model_path(self.base), check_gguf(adapter)
+        checked = check_gguf(adapter)
+        record = json.loads(adapter.with_suffix(".json").read_text(encoding="utf-8"))
+        size = checked.stat().st_size
+        if size != record["bytes"]:
+            raise ModelFileError(
+                f"{adapter} is {size} bytes, but its record says {record['bytes']}: the "
+                "installation is damaged; reinstall dilu"
+            )
+        return packaged_model_path(self.base), checked
+
+    def record(self) -> dict[str, Any]:
+        """The adapter's record: hashes, training recipe and report, dataset balance."""
+        adapter = Path(__file__).with_name("adapters") / self.adapter
+        return dict(json.loads(adapter.with_suffix(".json").read_text(encoding="utf-8")))
 
 
 DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(

@@ -1,0 +1,46 @@
+"""The distilled model dilu ships: SmolLM2-135M with the driving adapter of docs/distill.md."""
+
+from __future__ import annotations
+
+import pytest
+
+from dilu._io import sha256_file
+from dilu.agent import DriverAgent
+from dilu.envs.highway import HighwayEnvironment
+from dilu.llm.models import DISTILLED_MODELS, PACKAGED_MODELS, resolve_model_files
+from dilu.prompt import PromptStyle
+from dilu.types import DecodeStatus
+
+NAME = "smollm2-135m-driver"
+
+
+def test_the_shipped_adapter_matches_its_record() -> None:
+    assert NAME in DISTILLED_MODELS, "the package ships the adapter (package-data llm/adapters)"
+    model = DISTILLED_MODELS[NAME]
+    assert model.base in PACKAGED_MODELS
+    base, adapter = resolve_model_files(NAME)
+    record = model.record()
+    assert adapter is not None and adapter.name == record["file"]
+    assert sha256_file(adapter) == record["sha256"], "the adapter is the one measured"
+    assert base.name == record["base_model"]
+    assert record["recipe"]["config"]["base_model"] == model.base
+    assert record["dataset"]["recipe"]["description"] == "brief"
+
+
+@pytest.mark.llama
+@pytest.mark.slow
+def test_the_distilled_model_answers_a_brief_question_with_a_decision() -> None:
+    from dilu.llm.llama_cpp import LlamaCppClient
+
+    llm = LlamaCppClient(NAME, n_threads=1, max_tokens=48)
+    try:
+        assert llm.lora_path is not None and llm.lora_path.name == f"{NAME}.gguf"
+        agent = DriverAgent(llm, None, few_shot=0, prompt=PromptStyle(description="brief"))
+        with HighwayEnvironment("lane-4-density-2") as env:
+            scene = env.reset(3102)
+            decision = agent.decide(scene)
+        assert decision.status is DecodeStatus.PARSED, decision.raw_text
+        assert decision.action in scene.available_actions
+        assert decision.raw_text.rstrip().splitlines()[-1].startswith("Final decision:")
+    finally:
+        llm.close()
