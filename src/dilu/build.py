@@ -88,7 +88,7 @@ def build_memory(spec: MemorySpec, *, owner: str = "agent") -> FaissMemoryStore:
     if spec.mode == "copy":
         from dilu.eval.memory import memory_subset
 
-        return memory_subset(spec.source, spec.size, spec.kinds, agent=owner)
+        return memory_subset(spec.source, spec.size, spec.kinds, extra=spec.extra, agent=owner)
     from dilu.memory import FaissMemoryStore, load_seed_experiences
 
     if spec.source == SEED_MEMORY:

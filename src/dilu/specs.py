@@ -35,6 +35,10 @@ class MemorySpec(_Spec):
         size: only the first ``size`` experiences (in insertion order, after ``kinds``);
             ``None`` for all of them.
         kinds: only experiences of these kinds.
+        extra: after the first ``size``, also the next ``n`` experiences of each kind
+            named, in insertion order: ``((SUCCESS, 12),)`` adds the 12 success memories
+            that follow (the paper's reflection ablation adds success memories and
+            corrections to 20 initial ones). Needs ``size``.
         mode: ``"copy"`` recalls from an in-memory copy of the chosen experiences, so
             the saved store is never touched (what evaluations do); ``"open"`` opens
             the store itself, all of it (what ``dilu drive`` does), so ``size`` and
@@ -44,14 +48,22 @@ class MemorySpec(_Spec):
     source: str = Field(min_length=1)
     size: int | None = Field(None, ge=0)
     kinds: tuple[ExperienceKind, ...] | None = None
+    extra: tuple[tuple[ExperienceKind, int], ...] | None = None
     mode: Literal["copy", "open"] = "copy"
 
     @model_validator(mode="after")
     def _whole_when_opened(self) -> MemorySpec:
-        if self.mode == "open" and (self.size is not None or self.kinds is not None):
+        if self.mode == "open" and (
+            self.size is not None or self.kinds is not None or self.extra is not None
+        ):
             raise ValueError(
-                "an opened memory is the whole store: leave size and kinds unset, or use "
-                "mode='copy' to recall from part of it"
+                "an opened memory is the whole store: leave size, kinds and extra unset, or "
+                "use mode='copy' to recall from part of it"
+            )
+        if self.extra is not None and self.size is None:
+            raise ValueError(
+                "extra experiences follow the first size ones: set size (the initial "
+                "memories) as well"
             )
         return self
 

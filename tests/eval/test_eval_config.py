@@ -174,6 +174,21 @@ def test_check_reports_missing_files(tmp_path: Path) -> None:
     AgentSpec(name="d", kind="dilu", memory=str(tmp_path / "nope"), memory_size=0).check()
 
 
+def test_reflection_ablation_config_has_the_papers_arms() -> None:
+    config = load_config(CONFIGS / "reflection_ablation.toml")
+    arms = {
+        a.name: (a.memory_size, dict(a.memory_extra or ()), a.info().memory_size)
+        for a in config.agents
+    }
+    assert sorted(arms.values(), key=lambda v: v[2]) == [
+        (20, {}, 20),
+        (20, {ExperienceKind.CORRECTION: 6}, 26),
+        (20, {ExperienceKind.SUCCESS: 12}, 32),
+        (20, {ExperienceKind.SUCCESS: 12, ExperienceKind.CORRECTION: 6}, 38),
+    ]
+    assert {a.memory for a in config.agents} == {"results/learning/memory"}
+
+
 def test_memory_kinds_parse() -> None:
     config = parse_config(
         {
@@ -244,7 +259,7 @@ def test_options_left_off_keep_old_fingerprints() -> None:
     from dilu.eval.report import fingerprint
 
     del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
-    del data["max_llm_failures"], data["shot_order"], data["lessons"]
+    del data["max_llm_failures"], data["shot_order"], data["lessons"], data["memory_extra"]
     assert spec.info().fingerprint == fingerprint(data)
 
 
@@ -268,7 +283,7 @@ def test_embedded_cache_and_attention_options_are_fingerprinted_only_when_set() 
     )
     data = plain.model_dump(mode="json")
     del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
-    del data["max_llm_failures"], data["shot_order"], data["lessons"]
+    del data["max_llm_failures"], data["shot_order"], data["lessons"], data["memory_extra"]
     del data["llm"]["prompt_cache_mib"], data["llm"]["flash_attn"], data["llm"]["lora"]
     assert plain.info().fingerprint == fingerprint(data)
     live_only = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, prompt_cache_mib=0)})

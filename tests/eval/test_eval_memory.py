@@ -33,6 +33,60 @@ def test_subset_filters_kinds_before_counting(store_dir: Path) -> None:
     assert len(only_success) == 2
 
 
+def test_extra_adds_the_next_of_each_kind_after_the_initial_ones(tmp_path, make_memory) -> None:
+    # Kinds in turn: seed, success, correction, seed, success, correction, ...
+    store = make_memory(tmp_path / "big", count=12)
+    saved = list(FaissMemoryStore.open(store))
+    subset = memory_subset(
+        str(store), 3, extra=[(ExperienceKind.CORRECTION, 2), (ExperienceKind.SUCCESS, 1)]
+    )
+    # The first 3 (seed, success, correction), then the next 2 corrections and 1 success.
+    assert [e.id for e in subset] == [e.id for e in saved[:3]] + [
+        saved[5].id,
+        saved[8].id,
+        saved[4].id,
+    ]
+    with pytest.raises(ConfigError, match="holds 3 correction experiences after its first 3"):
+        memory_subset(str(store), 3, extra=[(ExperienceKind.CORRECTION, 4)], agent="x")
+    with pytest.raises(ConfigError, match="memory_extra needs memory_size"):
+        memory_subset(str(store), None, extra=[(ExperienceKind.SUCCESS, 1)])
+
+
+def test_an_agent_with_memory_extra_builds_that_subset(tmp_path, make_memory) -> None:
+    store = make_memory(tmp_path / "big", count=12)
+    spec = AgentSpec(
+        name="plus-success",
+        kind="dilu",
+        memory=str(store),
+        memory_size=4,
+        memory_extra={"success": 2},
+        llm=ScriptedLLMSpec(replies=["Final decision: 1"]),
+    )
+    assert spec.memory_extra == ((ExperienceKind.SUCCESS, 2),)
+    assert spec.info().memory_size == 6, "reports count the added experiences"
+    agent = build_agent(spec)
+    assert isinstance(agent, DriverAgent) and agent.memory is not None
+    kinds = [e.kind for e in agent.memory]
+    assert len(kinds) == 6 and kinds[4:] == [ExperienceKind.SUCCESS] * 2
+    plain = AgentSpec(name="plus-success", kind="dilu", memory=str(store), memory_size=4)
+    assert plain.info().fingerprint != spec.info().fingerprint
+    assert "memory_extra" not in plain.model_dump(exclude_none=True)
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"memory_extra": {"success": 2}}, "set memory_size"),
+        ({"memory_size": 4, "memory_extra": {"success": 0}}, "success = 0"),
+    ],
+)
+def test_memory_extra_is_checked(store_dir: Path, options, message) -> None:
+    with pytest.raises(ValueError, match=message):
+        AgentSpec(name="a", kind="dilu", memory=str(store_dir), **options)
+    with pytest.raises(ValueError, match="takes no memory_extra"):
+        AgentSpec(name="b", kind="teacher", memory_extra={"success": 1})
+
+
 def test_subset_searches_with_the_stored_vectors(store_dir: Path) -> None:
     source = FaissMemoryStore.open(store_dir)
     subset = memory_subset(str(store_dir), 6)

@@ -74,6 +74,10 @@ class AgentSpec(_Spec):
         memory_size: how many experiences of ``memory`` to use; ``None`` is all of
             them, 0 is zero-shot.
         memory_kinds: use only experiences of these kinds (seed, success, correction).
+        memory_extra: after the first ``memory_size``, also the next ``n`` experiences of
+            each kind named (a TOML table, ``{success = 12, correction = 6}``), in
+            insertion order: the paper's reflection ablation, which adds success
+            memories and corrections to 20 initial ones. Needs ``memory_size``.
         shots: experiences recalled into each prompt.
         intention: the driving intention stated in every question.
         risk_facts: add gaps, closing speeds and time to collision to the description.
@@ -110,6 +114,7 @@ class AgentSpec(_Spec):
     memory: str | None = None
     memory_size: int | None = Field(None, ge=0)
     memory_kinds: tuple[ExperienceKind, ...] | None = None
+    memory_extra: tuple[tuple[ExperienceKind, int], ...] | None = None
     shots: int = Field(3, ge=0)
     intention: str = DEFAULT_INTENTION
     risk_facts: bool = False
@@ -122,11 +127,29 @@ class AgentSpec(_Spec):
     max_llm_failures: int = Field(3, ge=0)
     model_path: str | None = None
 
+    @field_validator("memory_extra", mode="before")
+    @classmethod
+    def _extra_as_pairs(cls, value: Any) -> Any:
+        # A TOML table in the config; pairs in the spec, in the table's order.
+        return tuple(value.items()) if isinstance(value, Mapping) else value
+
     @model_validator(mode="after")
     def _consistent(self) -> AgentSpec:
         if self.kind == "dilu":
             if self.model_path is not None:
                 raise ValueError(f"agent {self.name!r}: model_path is for rl agents only")
+            if self.memory_extra is not None:
+                if self.memory_size is None:
+                    raise ValueError(
+                        f"agent {self.name!r}: memory_extra adds experiences after the first "
+                        "memory_size ones; set memory_size (the initial memories) too"
+                    )
+                bad = [f"{k.value} = {n}" for k, n in self.memory_extra if n < 1]
+                if bad or len({k for k, _ in self.memory_extra}) < len(self.memory_extra):
+                    raise ValueError(
+                        f"agent {self.name!r}: memory_extra takes each kind once with a count "
+                        f"of at least 1, got {', '.join(bad) or 'a kind twice'}"
+                    )
             if self.memory is None and self.memory_size:
                 raise ValueError(
                     f"agent {self.name!r}: memory_size {self.memory_size} needs a memory "
@@ -140,7 +163,14 @@ class AgentSpec(_Spec):
             return self
         extra = [
             f
-            for f in ("llm", "memory", "memory_size", "memory_kinds", "sticky_margin")
+            for f in (
+                "llm",
+                "memory",
+                "memory_size",
+                "memory_kinds",
+                "memory_extra",
+                "sticky_margin",
+            )
             if getattr(self, f) is not None
         ]
         extra += [f for f in ("fast_path", "safety") if getattr(self, f) is not False]
@@ -177,6 +207,8 @@ class AgentSpec(_Spec):
         if self.kind == "dilu":
             model = self.llm_spec().label()
             memory_size = 0 if self.zero_shot else self.memory_size
+            if memory_size and self.memory_extra:
+                memory_size += sum(n for _, n in self.memory_extra)
             shots = 0 if self.zero_shot else self.shots
         elif self.kind == "rl":
             model = Path(self.model_path or "").name
@@ -200,6 +232,8 @@ class AgentSpec(_Spec):
             del data["description"]
         if data["sticky_margin"] is None:
             del data["sticky_margin"]
+        if data["memory_extra"] is None:
+            del data["memory_extra"]
         if data["shot_order"] == "stable":
             del data["shot_order"]
         # Off, as agents recorded before lessons were shown; and moot without recall.
@@ -244,7 +278,10 @@ class AgentSpec(_Spec):
         memory = None
         if not self.zero_shot:
             memory = MemorySpec(
-                source=str(self.memory), size=self.memory_size, kinds=self.memory_kinds
+                source=str(self.memory),
+                size=self.memory_size,
+                kinds=self.memory_kinds,
+                extra=self.memory_extra,
             )
         fast_path = FastPath() if self.fast_path is True else (self.fast_path or None)
         return DriverSpec(

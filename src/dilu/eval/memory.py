@@ -59,6 +59,7 @@ def memory_subset(
     size: int | None = None,
     kinds: Sequence[ExperienceKind] | None = None,
     *,
+    extra: Sequence[tuple[ExperienceKind, int]] | None = None,
     agent: str = "agent",
 ) -> FaissMemoryStore:
     """A fresh in-memory store holding the first ``size`` experiences of ``memory``.
@@ -67,11 +68,14 @@ def memory_subset(
         memory: a saved store's directory, or ``"seed"`` for the shipped experiences.
         size: how many experiences to keep; ``None`` keeps all.
         kinds: keep only experiences of these kinds (before counting ``size``).
+        extra: after the first ``size``, also keep the next ``n`` experiences of each
+            ``(kind, n)`` given, in insertion order (the paper's reflection ablation:
+            20 initial memories, then 12 success memories and 6 corrections).
         agent: the agent asking, named in error messages.
 
     Raises:
         ConfigError: the directory does not exist or holds fewer than ``size``
-            experiences of the requested kinds.
+            experiences of the requested kinds, or fewer than ``n`` of a kind after them.
     """
     from dilu.memory.faiss_store import FaissMemoryStore
 
@@ -85,7 +89,18 @@ def memory_subset(
                 f"agent {agent!r}: memory {memory} holds {len(chosen)} experiences{of}, "
                 f"fewer than memory_size {size}; lower memory_size or use a larger memory"
             )
-        chosen = chosen[:size]
+        rest, chosen = chosen[size:], chosen[:size]
+        for kind, count in extra or ():
+            following = [e for e in rest if e.kind is kind][:count]
+            if len(following) < count:
+                raise ConfigError(
+                    f"agent {agent!r}: memory {memory} holds {len(following)} {kind.value} "
+                    f"experiences after its first {size}, fewer than the {count} of "
+                    "memory_extra; lower the count or use a larger memory"
+                )
+            chosen += following
+    elif extra:
+        raise ConfigError(f"agent {agent!r}: memory_extra needs memory_size (the initial ones)")
     subset = FaissMemoryStore(embedder=source.embedder, dedupe=False)
     if chosen:
         subset.add(chosen, vectors=source.vectors([e.id for e in chosen]))
