@@ -1,8 +1,8 @@
 """A first episode: the embedded model, the five seed experiences, and the protocol's setting.
 
 Everything runs offline on a CPU. The embedded model is tiny (it exercises the loop
-rather than driving well); point `OpenAICompatibleClient` at a real model to see
-the agent drive.
+rather than driving well); examples/distilled_driver.py drives with the model trained to
+drive, and `OpenAICompatibleClient` pointed at a capable model shows the agent at its best.
 
 Run: python examples/quickstart.py [--max-steps N] [--seed SEED]
 """

@@ -26,6 +26,7 @@ COVERED = {
     "custom_descriptor.py",
     "custom_llm_client.py",
     "custom_memory_store.py",
+    "distilled_driver.py",
     "driving.ipynb",
     "evaluation_grid.py",
     "quickstart.py",
@@ -108,6 +109,16 @@ def test_quickstart_drives_with_the_embedded_model() -> None:
     assert len(steps) == 1 and "prompt + " in steps[0], out
     assert "success steps: " in out
     assert "reasoning behind the last decision:" in out
+
+
+@pytest.mark.slow
+@needs_llama
+def test_distilled_driver_drives_behind_the_strict_guard() -> None:
+    out = run_example("distilled_driver.py", "--max-steps", "2", "--safety", "strict")
+    steps = [line for line in out.splitlines() if line.startswith("step ")]
+    assert len(steps) == 2 and all(" parsed " in s for s in steps), out
+    assert "the first question:\nLane 2 of 4 (0 leftmost)" in out, "the brief question"
+    assert out.rstrip().splitlines()[-1].startswith("Final decision: ")
 
 
 # -- the notebook ---------------------------------------------------------------------------
