@@ -43,3 +43,20 @@ def test_an_adapter_is_part_of_the_agents_identity_only_when_set() -> None:
     assert EmbeddedLLMSpec(model_path="smollm2-135m", lora="x/driver.gguf").label() == (
         "smollm2-135m+driver"
     )
+
+
+def test_a_distilled_model_asked_otherwise_than_trained_gets_a_warning() -> None:
+    from dilu.cli.common import distilled_model_warning
+    from dilu.llm.models import DISTILLED_MODELS
+    from dilu.prompt import PromptStyle
+
+    name = next(iter(DISTILLED_MODELS))
+    spec = EmbeddedLLMSpec(model_path=name)
+    assert distilled_model_warning(spec, PromptStyle(description="brief"), 0) is None
+    warning = distilled_model_warning(spec, PromptStyle(), 3)
+    assert warning is not None
+    assert (
+        "--description full --few-shot 3" in warning and "trained on --description brief" in warning
+    )
+    # Other models are asked however the user likes.
+    assert distilled_model_warning(EmbeddedLLMSpec(), PromptStyle(), 3) is None

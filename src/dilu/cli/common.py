@@ -184,6 +184,16 @@ def llm_spec_of(args: argparse.Namespace, *, n_threads: int | None = None) -> LL
         raise ConfigError(f"bad LLM option: {_problems(exc)}") from None
 
 
+def distilled_model_warning(spec: LLMSpec, style: PromptStyle, few_shot: int) -> str | None:
+    """A warning when a distilled model is asked otherwise than it was trained, else ``None``."""
+    from dilu.llm.specs import EmbeddedLLMSpec
+
+    if not isinstance(spec, EmbeddedLLMSpec) or spec.model_path is None:
+        return None
+    model = DISTILLED_MODELS.get(spec.model_path)
+    return model.mismatch(style.description, few_shot) if model is not None else None
+
+
 def _problems(exc: ValidationError) -> str:
     """A validation error in one line: each field, what is wrong, what was given."""
     lines = []

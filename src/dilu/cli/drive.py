@@ -20,6 +20,7 @@ from dilu.cli.common import (
     add_memory_arguments,
     add_prompt_arguments,
     add_setting_arguments,
+    distilled_model_warning,
     fast_path_of,
     guard_spec_of,
     llm_description,
@@ -106,6 +107,9 @@ def run(args: argparse.Namespace) -> int:
         sticky_margin=args.sticky_margin,
         max_llm_failures=failure_limit,
     )
+    warning = distilled_model_warning(spec.llm, spec.prompt, spec.few_shot)
+    if warning is not None:
+        print(f"warning: {warning}", file=sys.stderr)
     agent = build_driver(spec)
     memory, llm = agent.memory, agent.llm
     out.mkdir(parents=True, exist_ok=True)

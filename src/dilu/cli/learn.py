@@ -14,6 +14,7 @@ from dilu.cli.common import (
     add_llm_arguments,
     add_prompt_arguments,
     add_setting_arguments,
+    distilled_model_warning,
     guard_spec_of,
     llm_description,
     llm_failure_limit,
@@ -310,6 +311,9 @@ def run(args: argparse.Namespace) -> int:
     )
     reflection_spec = reflection_spec_of(args)
     open_or_create_store(Path(args.memory), args.embedder).close()
+    warning = distilled_model_warning(spec.llm, spec.prompt, spec.few_shot)
+    if warning is not None:
+        print(f"warning: {warning}", file=sys.stderr)
     agent = build_driver(spec)
     llm, memory = agent.llm, agent.memory
     reflection_llm = build_llm(reflection_spec) if reflection_spec is not None else None

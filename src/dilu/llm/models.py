@@ -370,12 +370,31 @@ class DistilledModel:
         adapter: the adapter's file name in ``dilu/llm/adapters/``; its record (recipe,
             hashes, measurements) sits beside it as ``<name>.json``.
         description: one line for listings and docs.
+        trained_style: the scene description style of the questions it was trained on.
+        trained_shots: the examples per question it was trained with.
     """
 
     name: str
     base: str
     adapter: str
     description: str
+    trained_style: str = "brief"
+    trained_shots: int = 0
+
+    def mismatch(self, style: str, shots: int) -> str | None:
+        """Say how asking with ``style`` and ``shots`` departs from training, if it does."""
+        asked = []
+        if style != self.trained_style:
+            asked.append(f"--description {style}")
+        if shots != self.trained_shots:
+            asked.append(f"--few-shot {shots}")
+        if not asked:
+            return None
+        return (
+            f"{self.name} was trained on --description {self.trained_style} "
+            f"--few-shot {self.trained_shots} questions; asked with {' '.join(asked)}, its "
+            "answers are not what docs/distill.md measured"
+        )
 
     def files(self) -> tuple[Path, Path]:
         """The base model's file and the adapter's, both checked.
