@@ -396,28 +396,34 @@ class DistilledModel:
             "answers are not what docs/distill.md measured"
         )
 
+    @property
+    def adapter_path(self) -> Path:
+        """Where the adapter's file sits, in this installation's ``dilu/llm/adapters/``."""
+        return _ADAPTERS / self.adapter
+
     def files(self) -> tuple[Path, Path]:
         """The base model's file and the adapter's, both checked.
 
         Raises:
             ModelFileError: the base model's package is missing or an adapter file is damaged.
         """
-        adapter = Path(__file__).with_name("adapters") / self.adapter
-        checked = check_gguf(adapter)
-        record = json.loads(adapter.with_suffix(".json").read_text(encoding="utf-8"))
+        checked = check_gguf(self.adapter_path)
+        expected = self.record()["bytes"]
         size = checked.stat().st_size
-        if size != record["bytes"]:
+        if size != expected:
             raise ModelFileError(
-                f"{adapter} is {size} bytes, but its record says {record['bytes']}: the "
+                f"{checked} is {size} bytes, but its record says {expected}: the "
                 "installation is damaged; reinstall dilu"
             )
         return packaged_model_path(self.base), checked
 
     def record(self) -> dict[str, Any]:
         """The adapter's record: hashes, training recipe and report, dataset balance."""
-        adapter = Path(__file__).with_name("adapters") / self.adapter
-        return dict(json.loads(adapter.with_suffix(".json").read_text(encoding="utf-8")))
+        text = self.adapter_path.with_suffix(".json").read_text(encoding="utf-8")
+        return dict(json.loads(text))
 
+
+_ADAPTERS = Path(__file__).with_name("adapters")
 
 DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
     {
@@ -430,7 +436,7 @@ DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
                 description="SmolLM2-135M with the distilled driving adapter (docs/distill.md)",
             ),
         )
-        if (Path(__file__).with_name("adapters") / m.adapter).is_file()
+        if m.adapter_path.is_file()
     }
 )
 """Distilled models whose adapters this installation ships (see docs/distill.md)."""
