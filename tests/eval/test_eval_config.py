@@ -10,6 +10,7 @@ from dilu.agent import DriverAgent
 from dilu.build import build_agent, build_llm
 from dilu.config import PROTOCOL_SEEDS, SETTINGS
 from dilu.errors import ConfigError
+from dilu.eval import run_experiment
 from dilu.eval.config import (
     AgentSpec,
     baseline_specs,
@@ -93,6 +94,14 @@ def test_scripted_models_need_explicit_permission() -> None:
         ({"name": "x", "agents": [{"name": "teacher", "kind": "teacher"}]}, "names repeat"),
         ({"name": "x", "baselines": []}, "nothing to evaluate"),
         ({"name": "x", "colour": "red"}, "colour"),
+        (
+            {"name": "x", "baselines": ["idle"], "comparisons": [["always-idle", "tea"]]},
+            r"comparisons name agents \['tea'\]",
+        ),
+        (
+            {"name": "x", "baselines": ["idle"], "comparisons": [["always-idle"] * 2]},
+            "with itself",
+        ),
         ({"name": "x", "runner": {"kind": "gpu"}}, "runner.kind"),
         (
             {"name": "x", "agents": [{"name": "a", "kind": "dilu", "fast_path": True}]},
@@ -333,3 +342,23 @@ def test_embedded_spec_passes_its_options_to_the_client(monkeypatch: pytest.Monk
     seen.clear()
     build_llm(EmbeddedLLMSpec(n_threads=1))
     assert "flash_attn" not in seen and "prompt_cache_mib" not in seen
+
+
+def test_comparisons_end_the_report_with_paired_tests(tmp_path: Path) -> None:
+    config = parse_config(
+        {
+            "name": "x",
+            "settings": ["lane-4-density-2"],
+            "env_id": "highway-fast-v0",
+            "seeds": [7100, 7101],
+            "max_steps": 2,
+            "baselines": ["idle", "teacher"],
+            "plots": False,
+            "runner": {"kind": "sequential"},
+            "comparisons": [["teacher", "always-idle"]],
+        }
+    )
+    run_experiment(config, tmp_path / "out")
+    text = (tmp_path / "out" / "report.md").read_text()
+    assert "## Paired tests (same seeds)" in text
+    assert "| teacher | always-idle | lane-4-density-2 | 2 |" in text

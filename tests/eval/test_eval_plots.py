@@ -4,10 +4,12 @@ from pathlib import Path
 
 import pytest
 
-from dilu.eval.report import AgentInfo, EpisodeRecord, EvaluationReport
+from dilu.eval.report import AgentInfo, EpisodeRecord, EvaluationReport, wilson_interval
 from dilu.types import EpisodeOutcome
 
 pytest.importorskip("matplotlib")
+
+from matplotlib.container import BarContainer  # noqa: E402
 
 from dilu.eval.plots import plot_success_rate, plot_success_steps, save_plots  # noqa: E402
 
@@ -91,3 +93,15 @@ def test_plots_of_an_empty_report() -> None:
     assert fig.get_axes()[0].get_title() == "(no episodes)"
     assert fig._suptitle.get_text() == "Success steps by agent"
     assert len(plot_success_rate(empty).get_axes()[0].patches) == 0
+
+
+def test_success_rate_bars_carry_wilson_intervals() -> None:
+    report = _report()
+    ax = plot_success_rate(report).get_axes()[0]
+    # The first agent's bars (always-idle), one per setting, and their error bars.
+    bars = next(c for c in ax.containers if isinstance(c, BarContainer))
+    segments = bars.errorbar.lines[2][0].get_segments()
+    for setting, segment in zip(report.settings, segments, strict=True):
+        records = report.select("always-idle", setting)
+        low, high = wilson_interval(sum(r.succeeded for r in records), len(records))
+        assert [y for _, y in segment] == pytest.approx([100 * low, 100 * high])

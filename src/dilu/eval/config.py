@@ -373,6 +373,10 @@ class ExperimentConfig(_Spec):
         runner: where the episodes run.
         videos: which episodes get a video, if any.
         plots: whether to draw the plots.
+        comparisons: pairs of agent names (baselines included) to test against each
+            other on the same seeds: ``report.md`` then ends with McNemar's exact test on
+            success and the Wilcoxon signed-rank test on success steps for each pair on
+            each setting (`dilu.eval.paired`).
     """
 
     name: str = Field(min_length=1)
@@ -389,6 +393,7 @@ class ExperimentConfig(_Spec):
     runner: RunnerSpec = Field(default_factory=RunnerSpec)
     videos: VideoSpec | None = None
     plots: bool = True
+    comparisons: list[tuple[str, str]] = Field(default_factory=list)
 
     @model_validator(mode="before")
     @classmethod
@@ -443,6 +448,15 @@ class ExperimentConfig(_Spec):
             raise ValueError("settings repeat; list each setting once")
         if not self.agents and not self.baselines:
             raise ValueError("no agents and no baselines: nothing to evaluate")
+        unknown = sorted({n for pair in self.comparisons for n in pair} - set(names))
+        if unknown:
+            raise ValueError(
+                f"comparisons name agents {unknown} that the experiment does not have; "
+                f"its agents are {names}"
+            )
+        same = [a for a, b in self.comparisons if a == b]
+        if same:
+            raise ValueError(f"comparisons pair {same} with itself; name two different agents")
         return self
 
     def resolved_settings(self) -> list[HighwaySetting]:

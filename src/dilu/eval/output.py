@@ -22,6 +22,7 @@ import logging
 import os
 import platform
 import shutil
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,7 @@ from pydantic import ValidationError
 
 from dilu._io import append_line, atomic_path, atomic_write_json, atomic_write_text, read_lines
 from dilu.errors import ConfigError
+from dilu.eval.paired import paired_table
 from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
 
 __all__ = [
@@ -278,7 +280,16 @@ class RunDirectory:
             changed.append(f"python {first.get('python')} -> {current['python']}")
         return changed
 
-    def write_report(self, report: EvaluationReport) -> None:
-        """Write report.json and report.md."""
+    def write_report(
+        self, report: EvaluationReport, comparisons: Sequence[tuple[str, str]] = ()
+    ) -> None:
+        """Write report.json and report.md; ``comparisons`` add a table of paired tests."""
         atomic_write_text(self.root / "report.json", report.to_json())
-        atomic_write_text(self.root / "report.md", report.to_markdown())
+        text = report.to_markdown()
+        if comparisons:
+            text += (
+                "\n## Paired tests (same seeds)\n\n"
+                "McNemar's exact test on success, the Wilcoxon signed-rank test on success "
+                "steps; two-sided p-values.\n\n" + paired_table(report, comparisons)
+            )
+        atomic_write_text(self.root / "report.md", text)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from dilu.errors import ConfigError, MissingDependencyError
-from dilu.eval.report import EpisodeRecord, EvaluationReport
+from dilu.eval.report import EpisodeRecord, EvaluationReport, wilson_interval
 from dilu.types import EpisodeOutcome, ExperienceKind
 
 if TYPE_CHECKING:
@@ -154,6 +154,9 @@ def plot_success_steps(report: EvaluationReport) -> Any:
 def plot_success_rate(report: EvaluationReport) -> Any:
     """Grouped bars of success rate (%) per setting, one bar per agent.
 
+    Each bar carries its 95 % Wilson interval (`dilu.eval.report.wilson_interval`) as an
+    error bar: at 17 episodes a bar of 18 % spans about 6 to 41 %.
+
     Returns:
         A matplotlib ``Figure``.
 
@@ -171,17 +174,31 @@ def plot_success_rate(report: EvaluationReport) -> Any:
         rates: list[float] = []
         xs: list[float] = []
         labels: list[str] = []
+        below: list[float] = []
+        above: list[float] = []
         for j, setting in enumerate(settings):
             records = report.select(agent, setting)
             if records:
-                rate = 100.0 * sum(r.succeeded for r in records) / len(records)
+                wins = sum(r.succeeded for r in records)
+                rate = 100.0 * wins / len(records)
+                low, high = wilson_interval(wins, len(records))
+                below.append(rate - 100.0 * low)
+                above.append(100.0 * high - rate)
                 rates.append(rate)
                 xs.append(j - 0.4 + width * (i + 0.5))
                 # Say how few episodes a bar stands on when coverage is partial.
                 labels.append(
                     f"{rate:.0f}" + (f"\nn={len(records)}" if len(records) < full else "")
                 )
-        bars = ax.bar(xs, rates, width * 0.95, label=agent, color=_PALETTE[i % len(_PALETTE)])
+        bars = ax.bar(
+            xs,
+            rates,
+            width * 0.95,
+            label=agent,
+            color=_PALETTE[i % len(_PALETTE)],
+            yerr=[below, above],
+            error_kw={"elinewidth": 0.8, "capsize": 2, "ecolor": "0.3"},
+        )
         ax.bar_label(bars, labels=labels, fontsize="x-small", padding=1)
     ax.set_xticks(range(len(settings)), settings)
     ax.set_ylim(0, 110)

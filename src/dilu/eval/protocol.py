@@ -263,7 +263,7 @@ def run_experiment(
         except MissingDependencyError as exc:
             report.notes.append(f"No plots: {exc}")
             logger.warning("no plots: %s", exc)
-    run_dir.write_report(report)
+    run_dir.write_report(report, config.comparisons)
     return report
 
 
