@@ -39,8 +39,15 @@ def test_llm_flags_become_the_spec_an_eval_config_would_hold(
     assert recorded["backend"] == "openai" and recorded["api_key_set"] is True
     assert "sk-secret" not in str(recorded), "the key itself is never recorded"
     assert llm_spec_of(_drive("--model-path", "x.gguf"), n_threads=2) == EmbeddedLLMSpec(
-        model_path="x.gguf", n_threads=2
+        model_path="x.gguf", n_threads=2, flash_attn=True
     )
+
+
+def test_flash_attention_is_on_unless_turned_off() -> None:
+    on = llm_spec_of(_drive())
+    off = llm_spec_of(_drive("--no-flash-attn"))
+    assert isinstance(on, EmbeddedLLMSpec) and on.flash_attn is True
+    assert isinstance(off, EmbeddedLLMSpec) and off.flash_attn is False
 
 
 @pytest.mark.parametrize(

@@ -106,6 +106,14 @@ def add_llm_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="ADAPTER",
         help="a GGUF LoRA adapter applied to the embedded model (dilu distill export writes one)",
     )
+    g.add_argument(
+        "--flash-attn",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="llama.cpp's flash attention for the embedded model (default: on; the same "
+        "decisions up to floating-point near-ties and about 10 %% faster prompt processing, "
+        "docs/results.md; --no-flash-attn as before)",
+    )
     g.add_argument("--temperature", type=float, default=0.0)
     g.add_argument("--max-tokens", type=int, default=None, help="most tokens per answer")
     g.add_argument("--timeout", type=float, default=60.0, help="seconds per request (openai)")
@@ -179,6 +187,7 @@ def llm_spec_of(args: argparse.Namespace, *, n_threads: int | None = None) -> LL
             temperature=args.temperature,
             max_tokens=args.max_tokens,
             n_threads=n_threads,
+            flash_attn=args.flash_attn,
         )
     except ValidationError as exc:
         raise ConfigError(f"bad LLM option: {_problems(exc)}") from None
