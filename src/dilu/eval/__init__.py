@@ -19,6 +19,13 @@ from dilu.eval.config import (
     parse_config,
 )
 from dilu.eval.memory import memory_subset
+from dilu.eval.paired import (
+    PairedComparison,
+    mcnemar_exact,
+    paired_comparison,
+    paired_table,
+    wilcoxon_signed_rank,
+)
 from dilu.eval.protocol import evaluate, run_experiment
 from dilu.eval.report import (
     VOLATILE_FIELDS,
@@ -51,6 +58,7 @@ __all__ = [
     "EvaluationReport",
     "ExperimentConfig",
     "OpenAILLMSpec",
+    "PairedComparison",
     "ProcessRunner",
     "Quartiles",
     "RayRunner",
@@ -67,10 +75,14 @@ __all__ = [
     "idle_agent",
     "load_config",
     "make_runner",
+    "mcnemar_exact",
     "memory_subset",
+    "paired_comparison",
+    "paired_table",
     "parse_config",
     "rl_agent",
     "run_experiment",
     "teacher_agent",
+    "wilcoxon_signed_rank",
     "wilson_interval",
 ]
