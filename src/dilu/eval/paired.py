@@ -10,12 +10,14 @@ no SciPy needed.
 from __future__ import annotations
 
 import math
+from collections import Counter
 from collections.abc import Iterable, Sequence
-from statistics import NormalDist
+from statistics import NormalDist, median
 
 from pydantic import BaseModel, ConfigDict
 
-from dilu.eval.report import EpisodeOutcome, EvaluationReport
+from dilu.eval.report import EvaluationReport, _fmt
+from dilu.types import EpisodeOutcome
 
 __all__ = [
     "PairedComparison",
@@ -44,7 +46,7 @@ def mcnemar_exact(only_a: int, only_b: int) -> float:
     if n == 0:
         return 1.0
     k = min(only_a, only_b)
-    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / float(2**n)
     return min(1.0, 2.0 * tail)
 
 
@@ -105,11 +107,9 @@ def wilcoxon_signed_rank(a: Sequence[float], b: Sequence[float]) -> tuple[float,
         tail = sum(counts[: low + 1]) + sum(counts[high:])
         if low == high:
             tail = sum(counts)
-        return w_plus, min(1.0, tail / 2**n)
+        return w_plus, min(1.0, tail / float(2**n))
     mean = total / 2
-    ties = {}
-    for r in ranks:
-        ties[r] = ties.get(r, 0) + 1
+    ties = Counter(ranks)
     variance = n * (n + 1) * (2 * n + 1) / 24 - sum(t**3 - t for t in ties.values()) / 48
     z = (w_plus - mean) / math.sqrt(variance)
     return w_plus, min(1.0, 2 * (1 - NormalDist().cdf(abs(z))))
@@ -147,14 +147,6 @@ class PairedComparison(BaseModel):
     wilcoxon_p: float
 
 
-def _median(values: Sequence[float]) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    mid = len(s) // 2
-    return float(s[mid]) if len(s) % 2 else (s[mid - 1] + s[mid]) / 2
-
-
 def paired_comparison(report: EvaluationReport, a: str, b: str, setting: str) -> PairedComparison:
     """Compare agents ``a`` and ``b`` of ``report`` on ``setting`` over their common seeds.
 
@@ -188,8 +180,8 @@ def paired_comparison(report: EvaluationReport, a: str, b: str, setting: str) ->
         only_b=only_b,
         neither=sum(not x and not y for x, y in wins),
         mcnemar_p=mcnemar_exact(only_a, only_b),
-        ss_median_a=_median(ss_a),
-        ss_median_b=_median(ss_b),
+        ss_median_a=median(ss_a) if ss_a else None,
+        ss_median_b=median(ss_b) if ss_b else None,
         ss_a_higher=sum(x > y for x, y in zip(ss_a, ss_b, strict=True)),
         ss_b_higher=sum(y > x for x, y in zip(ss_a, ss_b, strict=True)),
         wilcoxon_p=wilcoxon_signed_rank(ss_a, ss_b)[1],
@@ -203,7 +195,8 @@ def paired_table(
 ) -> str:
     """A markdown table of `paired_comparison` for each pair on each setting it ran on.
 
-    Pairs whose agents lack episodes on a setting are left out of that setting's rows.
+    Pairs where either agent has no finished episode on a setting are left out of that
+    setting's rows.
     """
     lines = [
         "| a | b | setting | seeds | both / only a / only b / neither | McNemar p "
@@ -212,17 +205,14 @@ def paired_table(
     ]
     for a, b in pairs:
         for setting in settings or report.settings:
-            if not report.select(a, setting) or not report.select(b, setting):
+            try:
+                c = paired_comparison(report, a, b, setting)
+            except ValueError:  # one of the two has no finished episode on this setting
                 continue
-            c = paired_comparison(report, a, b, setting)
             lines.append(
                 f"| {a} | {b} | {setting} | {c.pairs} "
                 f"| {c.both} / {c.only_a} / {c.only_b} / {c.neither} | {c.mcnemar_p:.3g} "
-                f"| {_fmt(c.ss_median_a)} / {_fmt(c.ss_median_b)} "
+                f"| {_fmt(c.ss_median_a, 'g')} / {_fmt(c.ss_median_b, 'g')} "
                 f"| {c.ss_a_higher} / {c.ss_b_higher} | {c.wilcoxon_p:.3g} |"
             )
     return "\n".join(lines) + "\n"
-
-
-def _fmt(value: float | None) -> str:
-    return "–" if value is None else f"{value:g}"

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
 from dilu.errors import ConfigError, MissingDependencyError
-from dilu.eval.report import EpisodeRecord, EvaluationReport, wilson_interval
+from dilu.eval.report import EpisodeRecord, EvaluationReport, summarise
 from dilu.types import EpisodeOutcome, ExperienceKind
 
 if TYPE_CHECKING:
@@ -154,7 +154,7 @@ def plot_success_steps(report: EvaluationReport) -> Any:
 def plot_success_rate(report: EvaluationReport) -> Any:
     """Grouped bars of success rate (%) per setting, one bar per agent.
 
-    Each bar carries its 95 % Wilson interval (`dilu.eval.report.wilson_interval`) as an
+    Each bar carries its 95 % Wilson interval (`Summary.success_low` / `success_high`) as an
     error bar: at 17 episodes a bar of 18 % spans about 6 to 41 %.
 
     Returns:
@@ -179,11 +179,10 @@ def plot_success_rate(report: EvaluationReport) -> Any:
         for j, setting in enumerate(settings):
             records = report.select(agent, setting)
             if records:
-                wins = sum(r.succeeded for r in records)
-                rate = 100.0 * wins / len(records)
-                low, high = wilson_interval(wins, len(records))
-                below.append(rate - 100.0 * low)
-                above.append(100.0 * high - rate)
+                summary = summarise(records)
+                rate = 100.0 * summary.success_rate
+                below.append(rate - 100.0 * summary.success_low)
+                above.append(100.0 * summary.success_high - rate)
                 rates.append(rate)
                 xs.append(j - 0.4 + width * (i + 0.5))
                 # Say how few episodes a bar stands on when coverage is partial.
