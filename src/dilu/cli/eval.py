@@ -85,6 +85,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="store_true",
         help="run nothing: rewrite the report and plots from the episodes recorded so far",
     )
+    p.add_argument(
+        "--reuse-from",
+        nargs="+",
+        default=(),
+        metavar="DIR",
+        help="results directories of earlier runs: copy the episodes they hold of an agent "
+        "with the same specification under any name (same setting, seed, limit, detail) "
+        "instead of running them again",
+    )
     p.add_argument("--quiet", action="store_true", help="print only the final table")
     p.set_defaults(func=run)
 
@@ -115,6 +124,16 @@ def run(args: argparse.Namespace) -> int:
     if overrides:
         config = parse_config({**config.model_dump(mode="json"), **overrides}, source=args.config)
     out = Path(args.out) if args.out else Path("runs") / config.name
+
+    if args.reuse_from:
+        # Copied before counting, so the progress bar counts them as recorded.
+        from dilu.eval.output import RunDirectory
+        from dilu.eval.protocol import select_agents
+        from dilu.eval.reuse import copy_episodes
+
+        specs, _ = select_agents(config, args.agents)
+        for copied in copy_episodes(config, specs, RunDirectory(out), args.reuse_from):
+            print(copied.note())
 
     count = 0
     planned, recorded = _planned(config, out, args.agents)

@@ -26,7 +26,7 @@ from dilu.eval.paired import (
     paired_table,
     wilcoxon_signed_rank,
 )
-from dilu.eval.protocol import evaluate, run_experiment
+from dilu.eval.protocol import evaluate, run_experiment, select_agents
 from dilu.eval.report import (
     VOLATILE_FIELDS,
     AgentInfo,
@@ -34,8 +34,10 @@ from dilu.eval.report import (
     EvaluationReport,
     Quartiles,
     Summary,
+    task_fingerprint,
     wilson_interval,
 )
+from dilu.eval.reuse import CopiedEpisodes, copy_episodes
 from dilu.eval.runner import (
     EpisodeTask,
     ProcessRunner,
@@ -52,6 +54,7 @@ __all__ = [
     "VOLATILE_FIELDS",
     "AgentInfo",
     "AgentSpec",
+    "CopiedEpisodes",
     "EmbeddedLLMSpec",
     "EpisodeRecord",
     "EpisodeTask",
@@ -70,6 +73,7 @@ __all__ = [
     "ThreadRunner",
     "VideoSpec",
     "baseline_specs",
+    "copy_episodes",
     "evaluate",
     "highway_env",
     "idle_agent",
@@ -82,6 +86,8 @@ __all__ = [
     "parse_config",
     "rl_agent",
     "run_experiment",
+    "select_agents",
+    "task_fingerprint",
     "teacher_agent",
     "wilcoxon_signed_rank",
     "wilson_interval",

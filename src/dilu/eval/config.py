@@ -218,8 +218,21 @@ class AgentSpec(_Spec):
             model=model,
             memory_size=memory_size,
             shots=shots,
-            fingerprint=fingerprint(self._identity()),
+            fingerprint=self.fingerprint(),
         )
+
+    def fingerprint(self, *, named: bool = True) -> str:
+        """A short hash of the agent's full specification.
+
+        Args:
+            named: with ``False`` the name is left out: two specs with equal unnamed
+                fingerprints build the same agent under different names (how
+                ``dilu eval --reuse-from`` finds episodes it can copy).
+        """
+        data = self._identity()
+        if not named:
+            del data["name"]
+        return fingerprint(data)
 
     def _identity(self) -> dict[str, Any]:
         # Options left off are left out, so specs written before they existed keep

@@ -25,8 +25,9 @@ from dilu.eval.report import (
     EpisodeKey,
     EpisodeRecord,
     EvaluationReport,
-    fingerprint,
+    task_fingerprint,
 )
+from dilu.eval.reuse import copied_in, copy_episodes
 from dilu.eval.runner import (
     AgentFactory,
     EnvFactory,
@@ -37,7 +38,7 @@ from dilu.eval.runner import (
 )
 from dilu.types import EpisodeOutcome
 
-__all__ = ["Agents", "VideoSelection", "evaluate", "run_experiment"]
+__all__ = ["Agents", "VideoSelection", "evaluate", "run_experiment", "select_agents"]
 
 logger = logging.getLogger(__name__)
 
@@ -130,15 +131,7 @@ def evaluate(
                         max_steps=max_steps,
                         env_factory=env_factory,
                         detail=detail,
-                        fingerprint=fingerprint(
-                            {
-                                "agent": info.model_dump(mode="json"),
-                                "setting": setting.model_dump(mode="json"),
-                                "seed": seed,
-                                "max_steps": max_steps,
-                                "detail": detail,
-                            }
-                        ),
+                        fingerprint=task_fingerprint(info, setting, seed, max_steps, detail),
                         video=str(run_dir.root / video) if run_dir and video else None,
                         video_name=video,
                         shares_clients=shares_clients,
@@ -185,6 +178,7 @@ def run_experiment(
     agents: Sequence[str] | None = None,
     run: bool = True,
     progress: Callable[[EpisodeRecord], None] | None = None,
+    reuse_from: Sequence[str | os.PathLike[str]] = (),
 ) -> EvaluationReport:
     """Run an experiment config into ``output`` and write its report and plots there.
 
@@ -201,23 +195,17 @@ def run_experiment(
             report then covers only them.
         run: with ``False``, run nothing: report (and plot) what ``output`` holds.
         progress: called with each new record.
+        reuse_from: results directories of earlier runs: the episodes they hold of an
+            agent with the same specification under any name (same setting, seed, limit
+            and detail) are copied into ``output`` instead of run again (see
+            `copy_episodes`); also with ``run=False``.
 
     Raises:
-        ConfigError: the config names missing files or unknown agents, or ``output`` holds another
-            experiment's records under the same agent names.
+        ConfigError: the config names missing files or unknown agents, ``output`` holds another
+            experiment's records under the same agent names, or a ``reuse_from`` directory
+            is not a results directory.
     """
-    specs, notes = config.agent_specs()
-    if agents is not None:
-        known = {s.name for s in specs}
-        unknown = [a for a in agents if a not in known]
-        if unknown:
-            raise ConfigError(
-                f"no agents named {unknown} in experiment {config.name!r}; "
-                f"its agents are: {sorted(known)}"
-            )
-        specs = [s for s in specs if s.name in agents]
-    for spec in specs:
-        spec.check()
+    specs, notes = select_agents(config, agents)
     run_dir = RunDirectory(output)
     run_dir.write_config(config.model_dump(mode="json"), Path(source) if source else None)
     changed = run_dir.record_versions()
@@ -226,6 +214,8 @@ def run_experiment(
             "Episodes in this directory were recorded with different package versions "
             f"(resumed after: {', '.join(changed)})."
         )
+    for copied in copy_episodes(config, specs, run_dir, reuse_from):
+        logger.info("%s", copied.note())
     if config.env_id not in (None, "highway-v0"):
         notes.append(f"Episodes ran on {config.env_id}, not the protocol's highway-v0.")
     if config.max_steps is not None:
@@ -255,6 +245,7 @@ def run_experiment(
         run=run,
         progress=progress,
     )
+    report.notes.extend(c.note() for c in copied_in(report.records))
     if config.plots:
         try:
             from dilu.eval.plots import save_plots
@@ -265,6 +256,33 @@ def run_experiment(
             logger.warning("no plots: %s", exc)
     run_dir.write_report(report, config.comparisons)
     return report
+
+
+def select_agents(
+    config: ExperimentConfig, agents: Sequence[str] | None = None
+) -> tuple[list[AgentSpec], list[str]]:
+    """The config's agent specs (only those named in ``agents``, if given), checked.
+
+    Returns:
+        The specs and the notes their expansion made (see `ExperimentConfig.agent_specs`).
+
+    Raises:
+        ConfigError: ``agents`` names an agent the config does not have, or a spec names
+            a missing memory or model file.
+    """
+    specs, notes = config.agent_specs()
+    if agents is not None:
+        known = {s.name for s in specs}
+        unknown = [a for a in agents if a not in known]
+        if unknown:
+            raise ConfigError(
+                f"no agents named {unknown} in experiment {config.name!r}; "
+                f"its agents are: {sorted(known)}"
+            )
+        specs = [s for s in specs if s.name in agents]
+    for spec in specs:
+        spec.check()
+    return specs, notes
 
 
 def _key(task: EpisodeTask) -> EpisodeKey:

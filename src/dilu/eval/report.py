@@ -34,6 +34,8 @@ from dilu.types import (
 if TYPE_CHECKING:
     import pandas as pd
 
+    from dilu.config import HighwaySetting
+
 __all__ = [
     "HARD_BRAKE_MPS2",
     "HEADWAY_LIMIT_S",
@@ -50,6 +52,7 @@ __all__ = [
     "Summary",
     "fingerprint",
     "summarise",
+    "task_fingerprint",
 ]
 
 Detail = Literal["full", "compact", "summary"]
@@ -231,6 +234,9 @@ class EpisodeRecord(_Model):
         started_at: when it started (UTC).
         video: the episode's video file, relative to the output directory, if one was made.
         episode: the episode itself, at the requested `Detail`.
+        copied_from: where the record was copied from (``DIR`` and the agent's name
+            there, ``DIR:NAME``) when ``dilu eval --reuse-from`` found the same episode of
+            the same agent in another run; ``None`` for an episode run here.
     """
 
     agent: AgentInfo
@@ -262,6 +268,7 @@ class EpisodeRecord(_Model):
     started_at: datetime
     video: str | None = None
     episode: EpisodeResult | None = None
+    copied_from: str | None = None
 
     @classmethod
     def from_episode(
@@ -771,6 +778,21 @@ def fingerprint(data: Any) -> str:
     """A short, stable hash of JSON-serialisable ``data``."""
     text = json.dumps(data, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def task_fingerprint(
+    info: AgentInfo, setting: HighwaySetting, seed: int, max_steps: int | None, detail: Detail
+) -> str:
+    """The hash of everything that determines one episode (`EpisodeRecord.task_fingerprint`)."""
+    return fingerprint(
+        {
+            "agent": info.model_dump(mode="json"),
+            "setting": setting.model_dump(mode="json"),
+            "seed": seed,
+            "max_steps": max_steps,
+            "detail": detail,
+        }
+    )
 
 
 def _pandas() -> Any:
