@@ -701,6 +701,22 @@ def test_cli_bad_arguments(
     assert not (tmp_path / "memory").exists(), "a refused run must not create the store"
 
 
+@pytest.mark.parametrize("option", ["--model", "--reflection-model"])
+def test_cli_missing_model_file_creates_no_store(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], option: str
+) -> None:
+    from dilu.cli import main
+
+    args = [
+        "learn", option, str(tmp_path / "no-such.gguf"), "--seeds", "1", "--reflector", "llm",
+        "--memory", str(tmp_path / "memory"), "--out", str(tmp_path / "out"),
+    ]  # fmt: skip
+    assert main(args) == 2
+    assert "no-such.gguf" in capsys.readouterr().err
+    assert not (tmp_path / "memory").exists(), "a refused run must not create the store"
+    assert not (tmp_path / "out").exists()
+
+
 def test_a_same_key_memory_is_logged_as_a_replacement_not_growth(tmp_path: Path) -> None:
     from dilu.learning import LearningReport
     from dilu.learning.learner import _store

@@ -310,13 +310,16 @@ def run(args: argparse.Namespace) -> int:
         max_llm_failures=failure_limit,
     )
     reflection_spec = reflection_spec_of(args)
+    # The clients check their options and model files when built (the model loads on its
+    # first request), so a wrong model path fails here, before the store is created.
+    reflection_llm = build_llm(reflection_spec) if reflection_spec is not None else None
+    build_llm(spec.llm).close()
     open_or_create_store(Path(args.memory), args.embedder).close()
     warning = distilled_model_warning(spec.llm, spec.prompt, spec.few_shot)
     if warning is not None:
         print(f"warning: {warning}", file=sys.stderr)
     agent = build_driver(spec)
     llm, memory = agent.llm, agent.memory
-    reflection_llm = build_llm(reflection_spec) if reflection_spec is not None else None
     # build_driver opened the store itself: a FaissMemoryStore.
     assert isinstance(memory, FaissMemoryStore)
     staged = open_staged_store(Path(args.staged_out), memory) if args.mode == "staged" else None
