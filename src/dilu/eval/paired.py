@@ -16,7 +16,7 @@ from statistics import NormalDist, median
 
 from pydantic import BaseModel, ConfigDict
 
-from dilu.eval.report import EvaluationReport, _fmt
+from dilu.eval.report import EvaluationReport, format_cell
 from dilu.types import EpisodeOutcome
 
 __all__ = [
@@ -212,7 +212,7 @@ def paired_table(
             lines.append(
                 f"| {a} | {b} | {setting} | {c.pairs} "
                 f"| {c.both} / {c.only_a} / {c.only_b} / {c.neither} | {c.mcnemar_p:.3g} "
-                f"| {_fmt(c.ss_median_a, 'g')} / {_fmt(c.ss_median_b, 'g')} "
+                f"| {format_cell(c.ss_median_a, 'g')} / {format_cell(c.ss_median_b, 'g')} "
                 f"| {c.ss_a_higher} / {c.ss_b_higher} | {c.wilcoxon_p:.3g} |"
             )
     return "\n".join(lines) + "\n"

@@ -51,6 +51,7 @@ __all__ = [
     "Quartiles",
     "Summary",
     "fingerprint",
+    "format_cell",
     "summarise",
     "task_fingerprint",
 ]
@@ -566,7 +567,8 @@ def summarise(records: Sequence[EpisodeRecord]) -> Summary:
     )
 
 
-def _fmt(value: float | None, spec: str) -> str:
+def format_cell(value: float | None, spec: str) -> str:
+    """``value`` formatted with ``spec`` for a table, or a dash when missing or not finite."""
     return "–" if value is None or not math.isfinite(value) else format(value, spec)
 
 
@@ -707,9 +709,10 @@ class EvaluationReport(_Model):
             lines.append(
                 f"| {s.agent.name} | {setting} | {episodes} | {s.success_rate:.0%} "
                 f"| {s.success_steps if s.success_steps else '–'} | {s.collision_rate:.0%} "
-                f"| {_fmt(s.mean_speed, '.1f')} | {s.lane_changes:.1f} "
-                f"| {_fmt(s.latency_p50, '.2f')} / {_fmt(s.latency_p95, '.2f')} "
-                f"| {_fmt(s.prompt_tokens, '.0f')} / {_fmt(s.completion_tokens, '.0f')} "
+                f"| {format_cell(s.mean_speed, '.1f')} | {s.lane_changes:.1f} "
+                f"| {format_cell(s.latency_p50, '.2f')} / {format_cell(s.latency_p95, '.2f')} "
+                f"| {format_cell(s.prompt_tokens, '.0f')} "
+                f"/ {format_cell(s.completion_tokens, '.0f')} "
                 f"| {s.parsed} / {s.reasked} / {s.fallback} |"
                 + (f" {s.vetoed} / {s.memory_path} |" if guarded else "")
             )
@@ -768,8 +771,9 @@ def _exposure_table(summaries: Sequence[Summary]) -> str:
             brakes = "–" if s.hard_brakes is None else str(s.hard_brakes)
             lines.append(
                 f"| {s.setting} | {s.agent.name} | {s.decisions} "
-                f"| {_fmt(s.ttc_under_2s, '.1%')} | {_fmt(s.headway_under_1s, '.1%')} "
-                f"| {brakes} | {_fmt(s.distance_m, '.0f')} |"
+                f"| {format_cell(s.ttc_under_2s, '.1%')} "
+                f"| {format_cell(s.headway_under_1s, '.1%')} "
+                f"| {brakes} | {format_cell(s.distance_m, '.0f')} |"
             )
     return "\n".join(lines) + "\n"
 
