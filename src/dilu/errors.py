@@ -17,7 +17,8 @@ Hierarchy::
     │   └── ModelFileError       a local model file is missing or corrupt
     └── MemoryStoreError         a memory store failed
         ├── MemoryCorruptError   a stored file fails its checks
-        └── MemoryMismatchError  the store was built with another embedder or dimension
+        ├── MemoryMismatchError  the store was built with another embedder or dimension
+        └── MemoryChangedError   another program saved the store since it was loaded
 
 Every message says what was wrong and what to do about it. No message contains an API key.
 """
@@ -35,6 +36,7 @@ __all__ = [
     "LLMResponseError",
     "LLMTimeoutError",
     "LLMUnavailableError",
+    "MemoryChangedError",
     "MemoryCorruptError",
     "MemoryMismatchError",
     "MemoryStoreError",
@@ -130,3 +132,10 @@ class MemoryCorruptError(MemoryStoreError):
 
 class MemoryMismatchError(MemoryStoreError):
     """The store was built with a different embedder or vector dimension."""
+
+
+class MemoryChangedError(MemoryStoreError):
+    """A conditional save found that another program saved the store since it was loaded.
+
+    Raised by ``FaissMemoryStore.save(if_generation=...)``; nothing was written.
+    """

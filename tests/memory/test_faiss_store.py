@@ -1,7 +1,8 @@
 import numpy as np
 import pytest
 
-from dilu.errors import ConfigError, MemoryMismatchError, MemoryStoreError
+from dilu.errors import ConfigError, MemoryChangedError, MemoryMismatchError, MemoryStoreError
+from dilu.memory import load_seed_experiences
 from dilu.memory.embedders import HashingEmbedder, SceneEmbedder
 from dilu.memory.faiss_store import MIN_IVF_TRAIN, FaissMemoryStore
 from dilu.testing import check_memory_store
@@ -246,3 +247,26 @@ def test_save_refuses_foreign_or_occupied_folders(tmp_path, samples):
     with pytest.raises(MemoryStoreError, match="already holds a memory store"):
         other.save(tmp_path / "a")
     assert len(FaissMemoryStore.open(tmp_path / "a")) == 2
+
+
+def test_conditional_store_save_refuses_a_newer_generation(tmp_path):
+    seeds = load_seed_experiences()
+    new = FaissMemoryStore(path=tmp_path / "m")  # bound to the folder, not saved yet
+    new.add(seeds[4:5])
+    first = FaissMemoryStore()
+    first.add(seeds[:2])
+    first.save(tmp_path / "m")
+    with pytest.raises(MemoryChangedError, match="since this store was created"):
+        new.save(if_unchanged=True)
+    mine, theirs = FaissMemoryStore.open(tmp_path / "m"), FaissMemoryStore.open(tmp_path / "m")
+    theirs.add(seeds[2:3])
+    theirs.save()
+    mine.add(seeds[3:4])
+    with pytest.raises(MemoryChangedError, match="another program saved"):
+        mine.save(if_unchanged=True)
+    assert len(FaissMemoryStore.open(tmp_path / "m")) == 3, "their save is intact"
+    assert len(mine) == 3, "my change is still in memory"
+    mine.save()  # unconditional: the last save wins, as without the option
+    assert {e.id for e in FaissMemoryStore.open(tmp_path / "m")} == {
+        e.id for e in [*seeds[:2], seeds[3]]
+    }

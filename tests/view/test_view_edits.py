@@ -206,3 +206,46 @@ def test_review_commit_refuses_a_store_changed_on_disk(copy):
     assert FaissMemoryStore.open(copy["root"] / "learn-memory").get(exp.id) is None
     assert (copy["learn"] / REVIEW_PENDING).is_file(), "the verdicts are kept"
     assert review.commit().approved == 1
+
+
+def _save_from_another_program_first(handle: StoreHandle, monkeypatch, folder: Path) -> str:
+    """Make the next save of ``handle``'s store find that another program saved just before.
+
+    The race the checks before a save cannot see: the other save lands after them.
+    Returns the id of the memory the other program removed.
+    """
+    store = handle.store
+    original = store.save
+    removed = next(iter(store)).id
+
+    def racing(*args, **kwargs):
+        outside = FaissMemoryStore.open(folder)
+        outside.remove([removed])
+        outside.save()
+        monkeypatch.setattr(store, "save", original)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(store, "save", racing)
+    return removed
+
+
+def test_a_save_by_another_program_after_the_checks_is_not_overwritten(copy, monkeypatch):
+    handle = _handle(copy["memory"])
+    exp = list(handle.store)[1]
+    removed = _save_from_another_program_first(handle, monkeypatch, copy["memory"])
+    with pytest.raises(EditConflict, match="store on disk changed") as err:
+        handle.update(
+            exp.id, MemoryEdit("Mine.\nFinal decision: 1", "IDLE"), seen=etag(exp), reviewer="a"
+        )
+    assert err.value.current is not None and err.value.current.reasoning == exp.reasoning
+    on_disk = FaissMemoryStore.open(copy["memory"])
+    assert on_disk.get(removed) is None, "the other program's change is kept"
+    assert on_disk.get(exp.id).reasoning == exp.reasoning, "the edit was not saved"
+    # The view has reloaded: the edit, made again, is saved on top of the other change.
+    assert handle.get(removed) is None
+    handle.update(
+        exp.id, MemoryEdit("Mine.\nFinal decision: 1", "IDLE"), seen=etag(exp), reviewer="a"
+    )
+    on_disk = FaissMemoryStore.open(copy["memory"])
+    assert on_disk.get(exp.id).reasoning == "Mine.\nFinal decision: 1"
+    assert on_disk.get(removed) is None

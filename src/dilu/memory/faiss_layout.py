@@ -36,12 +36,13 @@ from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from datetime import datetime, timezone
 from pathlib import Path
+from types import EllipsisType
 from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from dilu._io import atomic_write, fsync_dir, fsync_file, lock_exclusive, sha256_file
-from dilu.errors import MemoryCorruptError, MemoryStoreError
+from dilu.errors import MemoryChangedError, MemoryCorruptError, MemoryStoreError
 from dilu.types import Experience, ExperienceKind
 
 __all__ = [
@@ -286,6 +287,7 @@ def write_generation(
     catalog: Catalog,
     manifest: Manifest,
     new_home: bool,
+    if_generation: int | None | EllipsisType = ...,
 ) -> int:
     """Write a new generation of a store into ``root`` and switch the manifest to it.
 
@@ -297,11 +299,17 @@ def write_generation(
         manifest: the manifest's store fields; generation, folders, files and times
             are filled in here.
         new_home: the store is moving to ``root``, which must then hold no store yet.
+        if_generation: write only if ``root``'s current generation is this one, or with
+            ``None`` only if ``root`` holds no store yet (checked under the folder's lock,
+            so no other save can come in between); ``...`` (default) writes whatever the
+            folder holds.
 
     Returns:
         The generation number written.
 
     Raises:
+        MemoryChangedError: ``if_generation`` is not the current generation; nothing
+            was written.
         MemoryStoreError: ``root`` is unsuitable, or writing failed; the previously saved
             state is then untouched.
     """
@@ -321,6 +329,14 @@ def write_generation(
             raise MemoryStoreError(
                 f"{root} already holds a memory store; open it with FaissMemoryStore.open() "
                 "and merge, or save to an empty folder"
+            )
+        found = current.generation if current is not None else None
+        if if_generation is not ... and found != if_generation:
+            since = "was created" if if_generation is None else f"loaded generation {if_generation}"
+            raise MemoryChangedError(
+                f"another program saved the memory store in {root} (generation {found}) since "
+                f"this store {since}, so nothing was written; reopen the store, make the "
+                "change again and save"
             )
         gens = [int(m.group(1)) for p in root.iterdir() if (m := _GEN_DIR.match(p.name))]
         generation = max([*gens, current.generation if current else 0]) + 1

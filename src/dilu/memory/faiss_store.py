@@ -15,6 +15,7 @@ import threading
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
+from types import EllipsisType
 from typing import Any, Literal
 
 import numpy as np
@@ -729,14 +730,23 @@ class FaissMemoryStore(MemoryStore):
 
     # ----------------------------------------------------------- persistence
 
-    def save(self, path: str | Path | None = None) -> None:
+    def save(self, path: str | Path | None = None, *, if_unchanged: bool = False) -> None:
         """Write the store to ``path`` (or the store's own path) crash-safely.
 
         Saving to a new path binds the store to it. An in-memory store with no path
         has nothing to persist. Saving without changes since the last save does
         nothing.
 
+        Args:
+            path: where to save; the store's own path by default.
+            if_unchanged: save to the store's own path only if no other program saved
+                there since this store loaded or last saved it (checked under the folder's
+                lock). Without it the last save wins, and changes another program saved
+                meanwhile are dropped from the folder's current generation.
+
         Raises:
+            MemoryChangedError: ``if_unchanged`` and the folder holds a newer generation;
+                nothing was written and the changes are still in memory.
             MemoryStoreError: writing failed (for example the disk is full); the
                 previously saved state is untouched and the changes are still in memory.
         """
@@ -746,14 +756,21 @@ class FaissMemoryStore(MemoryStore):
                 return
             if target == self.path and not self._dirty and self._generation is not None:
                 return
-            generation = self._write(target, new_home=target != self.path)
+            own = target == self.path
+            generation = self._write(
+                target,
+                new_home=not own,
+                if_generation=self._generation if own and if_unchanged else ...,
+            )
             self.path, self._generation, self._dirty = target, generation, False
 
     def close(self) -> None:
         """Save pending changes (if the store has a path)."""
         self.save()
 
-    def _write(self, root: Path, new_home: bool) -> int:
+    def _write(
+        self, root: Path, new_home: bool, if_generation: int | None | EllipsisType = ...
+    ) -> int:
         records = list(self._records.items())
         meta = [self._lookup.meta[label] for label, _ in records]
         catalog = Catalog(
@@ -783,6 +800,7 @@ class FaissMemoryStore(MemoryStore):
             catalog=catalog,
             manifest=manifest,
             new_home=new_home,
+            if_generation=if_generation,
         )
 
     def _load(self, root: Path, manifest: Manifest, verify: bool) -> None:

@@ -20,7 +20,7 @@ from datetime import datetime, timezone
 from typing import TYPE_CHECKING
 
 from dilu.decode import DECISION_PREFIX, FinalLineDecoder
-from dilu.errors import DiLuError, MemoryStoreError
+from dilu.errors import DiLuError, MemoryChangedError, MemoryStoreError
 from dilu.types import Action, Experience, Recall, Scene
 from dilu.view.folder import StoreRef
 
@@ -323,12 +323,7 @@ class StoreHandle:
             )
         before = self.refresh()
         if before is not None:
-            raise EditConflict(
-                f"the store on disk changed (generation {before} -> {self._loaded}) since this "
-                "page was loaded, so nothing was saved. The memory as it is stored now is shown; "
-                "your text is kept in the form: check it and save again",
-                self.store.get(experience_id),
-            )
+            raise self._changed_on_disk(experience_id, f" (generation {before} -> {self._loaded})")
         current = self.store.get(experience_id)
         if current is None:
             raise EditConflict("this memory was deleted meanwhile; nothing was saved", None)
@@ -340,6 +335,14 @@ class StoreHandle:
                 current,
             )
         return current
+
+    def _changed_on_disk(self, experience_id: str, how: str = "") -> EditConflict:
+        return EditConflict(
+            f"the store on disk changed{how} since this page was loaded, so nothing was "
+            "saved. The memory as it is stored now is shown; your text is kept in the form: "
+            "check it and save again",
+            self.store.get(experience_id),
+        )
 
     def update(
         self, experience_id: str, edit: MemoryEdit, *, seen: str, reviewer: str
@@ -360,7 +363,11 @@ class StoreHandle:
         with self._lock:
             current = self._check(experience_id, seen)
             updated = apply_edit(current, edit, reviewer=reviewer)
-            self._save([updated], remove=())
+            try:
+                self._save([updated], remove=())
+            except MemoryChangedError:
+                # Another program saved between the check and this save: reloaded.
+                raise self._changed_on_disk(experience_id) from None
             return updated
 
     def delete(self, experience_id: str, *, seen: str) -> None:
@@ -372,7 +379,10 @@ class StoreHandle:
         """
         with self._lock:
             self._check(experience_id, seen)
-            self._save([], remove=[experience_id])
+            try:
+                self._save([], remove=[experience_id])
+            except MemoryChangedError:
+                raise self._changed_on_disk(experience_id) from None
 
     def _save(self, add: list[Experience], remove: Iterable[str]) -> None:
         store = self.store
@@ -382,7 +392,9 @@ class StoreHandle:
                 store.remove(removing)
             if add:
                 store.add(add)
-            store.save()
+            # Only onto the generation the checks saw: another program's save in between
+            # is refused under the folder's lock instead of overwritten.
+            store.save(if_unchanged=True)
         except MemoryStoreError:
             # Drop the unsaved change so the view shows what is on disk.
             self._store = self._open()
@@ -392,7 +404,12 @@ class StoreHandle:
     def replace_all(self, add: list[Experience], remove: Iterable[str]) -> None:
         """Add and remove memories in one save (one new generation), without the form checks.
 
+        The save goes only onto the generation the view loaded, so nothing another
+        program saved meanwhile is overwritten.
+
         Raises:
+            MemoryChangedError: another program saved the store since the view loaded it;
+                nothing was saved and the view has reloaded the store.
             MemoryStoreError: saving failed (the saved store is unchanged).
         """
         with self._lock:
