@@ -90,7 +90,7 @@ def test_a_dead_worker_is_replaced_and_its_episode_recorded_once(tmp_path: Path)
 def test_an_exception_in_a_task_is_not_retried(tmp_path: Path) -> None:
     tries = tmp_path / "tries"
     tries.mkdir()
-    with pytest.raises(ConfigError, match="cannot be built"):
+    with pytest.raises(ConfigError, match="cannot be built") as err:
         evaluate(
             {"broken": functools.partial(_always_raises, str(tries))},
             TINY,
@@ -99,6 +99,9 @@ def test_an_exception_in_a_task_is_not_retried(tmp_path: Path) -> None:
             runner=RayRunner(workers=1),
         )
     assert len(list(tries.iterdir())) == 1
+    # dilu's own error, as the other runners raise it: not Ray's traceback-laden wrapper.
+    assert type(err.value) is ConfigError
+    assert str(err.value) == "this agent cannot be built"
 
 
 def test_retries_are_configurable() -> None:

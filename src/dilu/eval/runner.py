@@ -513,7 +513,15 @@ class RayRunner(Runner):
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 for ref in done:
-                    yield ray.get(ref)
+                    try:
+                        record = ray.get(ref)
+                    except ray.exceptions.RayTaskError as exc:
+                        # Ray's wrapper is also the task's exception class, but its message
+                        # is the worker's whole traceback; dilu's errors carry their own.
+                        if isinstance(exc.cause, DiLuError):
+                            raise exc.cause from None
+                        raise
+                    yield record
         finally:
             for ref in pending:
                 try:
