@@ -144,3 +144,4 @@ def test_paired_comparison_pairs_by_seed() -> None:
     assert "| a | b | lane-4-density-2 | 3 | 1 / 1 / 0 / 1 | 1 |" in table
     with pytest.raises(ValueError, match="no finished episodes of agent 'c'"):
         paired_comparison(report, "a", "c", "lane-4-density-2")
+    assert paired_table(report, [("a", "c")]) == "", "no rows: no table at all"

@@ -286,10 +286,11 @@ class RunDirectory:
         """Write report.json and report.md; ``comparisons`` add a table of paired tests."""
         atomic_write_text(self.root / "report.json", report.to_json())
         text = report.to_markdown()
-        if comparisons:
+        table = paired_table(report, comparisons) if comparisons else ""
+        if table:  # none while the compared agents have no episodes yet
             text += (
                 "\n## Paired tests (same seeds)\n\n"
                 "McNemar's exact test on success, the Wilcoxon signed-rank test on success "
-                "steps; two-sided p-values.\n\n" + paired_table(report, comparisons)
+                "steps; two-sided p-values.\n\n" + table
             )
         atomic_write_text(self.root / "report.md", text)

@@ -196,7 +196,7 @@ def paired_table(
     """A markdown table of `paired_comparison` for each pair on each setting it ran on.
 
     Pairs where either agent has no finished episode on a setting are left out of that
-    setting's rows.
+    setting's rows; with no row left the table is the empty string.
     """
     lines = [
         "| a | b | setting | seeds | both / only a / only b / neither | McNemar p "
@@ -215,4 +215,4 @@ def paired_table(
                 f"| {format_cell(c.ss_median_a, 'g')} / {format_cell(c.ss_median_b, 'g')} "
                 f"| {c.ss_a_higher} / {c.ss_b_higher} | {c.wilcoxon_p:.3g} |"
             )
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines) + "\n" if len(lines) > 2 else ""
