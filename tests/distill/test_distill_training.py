@@ -45,18 +45,18 @@ def dataset(tmp_path_factory):
 
 
 def _config(base, **kw):
-    return TrainingConfig(
-        base_model=str(base),
-        lora_rank=4,
-        batch_size=2,
-        micro_batch=2,
-        epochs=1.2,
-        warmup_steps=1,
-        threads=1,
-        checkpoint_every=1,
-        validation_samples=3,
-        **kw,
-    )
+    options = {
+        "base_model": str(base),
+        "lora_rank": 4,
+        "batch_size": 2,
+        "micro_batch": 2,
+        "epochs": 1.2,
+        "warmup_steps": 1,
+        "threads": 1,
+        "checkpoint_every": 1,
+        "validation_samples": 3,
+    }
+    return TrainingConfig(**{**options, **kw})
 
 
 def _weights(run):
@@ -158,3 +158,28 @@ def test_exported_adapter_loads_in_llama_cpp_and_drives(tmp_path, dataset, tiny_
     agreement = check_agreement(run, out, limit=2, max_tokens=6)
     assert agreement.prompts == 2 and 0 <= agreement.same_text <= 2
     llm.close()
+
+
+def test_an_exported_adapter_reads_back_into_the_run_it_came_from(tmp_path, dataset, tiny_base):
+    """Training from a GGUF adapter starts where its torch run ended (f16 rounding aside)."""
+    import torch
+
+    from dilu.distill.export import export_adapter
+    from dilu.errors import ConfigError
+
+    first = tmp_path / "r1"
+    train(dataset, first, _config(tiny_base))
+    out = tmp_path / "r1.gguf"
+    export_adapter(first, out)
+    trained = _weights(first)
+    # One step of a vanishing learning rate: the adapter written is the file's, read back.
+    again = tmp_path / "from-gguf"
+    options = {"init_adapter": str(out), "epochs": 0.01, "learning_rate": 1e-12}
+    train(dataset, again, _config(tiny_base, **options))
+    read = _weights(again)
+    assert set(read) == set(trained)
+    for name, value in trained.items():
+        # 1e-12 of a learning rate moves nothing; f16 storage costs about 1e-3 relative.
+        assert torch.allclose(read[name], value, rtol=2e-3, atol=1e-4), name
+    with pytest.raises(ConfigError, match="rank-4 adapter"):
+        train(dataset, tmp_path / "bad", _config(tiny_base, init_adapter=str(out), lora_rank=8))

@@ -115,7 +115,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.add_argument("--threads", type=int, default=None)
     tr.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto")
     tr.add_argument("--checkpoint-every", type=int, default=10)
-    tr.add_argument("--init", type=Path, default=None, help="start from this run's adapter")
+    tr.add_argument(
+        "--init",
+        default=None,
+        metavar="ADAPTER",
+        help="start from this adapter: an earlier run's adapter folder, an exported .gguf "
+        "adapter, or a distilled model's name (smollm2-135m-driver: the shipped one)",
+    )
     tr.set_defaults(func=_train)
 
     ex = actions.add_parser(

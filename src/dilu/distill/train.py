@@ -91,8 +91,10 @@ class TrainingConfig(BaseModel):
         bf16: compute in bfloat16 autocast (on CPU only where it pays; measured in the docs).
         checkpoint_every: optimizer steps between checkpoints.
         validation_samples: how many validation samples the final loss is measured on.
-        init_adapter: start from this LoRA adapter folder (an earlier run's ``adapter``)
-            instead of a fresh one: a second round of distillation continues the first.
+        init_adapter: start from this LoRA adapter instead of a fresh one (a second round
+            of distillation continues the first): an earlier run's ``adapter`` folder, a
+            GGUF adapter file that `export_adapter` wrote, or a distilled model's name
+            (``smollm2-135m-driver``: the adapter the package ships).
     """
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -434,10 +436,14 @@ def _trainable(model: Any, config: TrainingConfig, torch: Any) -> Any:
         return model
     from peft import LoraConfig, PeftModel, get_peft_model
 
-    if config.init_adapter is not None:
+    gguf_init = _gguf_init(config.init_adapter) if config.init_adapter is not None else None
+    if config.init_adapter is not None and gguf_init is None:
         folder = Path(config.init_adapter)
         if not (folder / "adapter_config.json").is_file():
-            raise ConfigError(f"{folder} holds no LoRA adapter (no adapter_config.json)")
+            raise ConfigError(
+                f"{folder} holds no LoRA adapter (no adapter_config.json); pass an earlier "
+                "run's adapter folder, a GGUF adapter file or a distilled model's name"
+            )
         held = json.loads((folder / "adapter_config.json").read_text())
         if held.get("r") != config.lora_rank:
             raise ConfigError(
@@ -459,7 +465,29 @@ def _trainable(model: Any, config: TrainingConfig, torch: Any) -> Any:
         bias="none",
         task_type="CAUSAL_LM",
     )
-    return get_peft_model(model, lora)
+    if gguf_init is None:
+        return get_peft_model(model, lora)
+    from dilu.distill.gguf_lora import load_gguf_lora, read_gguf_lora
+
+    held_gguf = read_gguf_lora(gguf_init)
+    if held_gguf.rank != config.lora_rank or held_gguf.alpha != config.lora_alpha:
+        raise ConfigError(
+            f"{gguf_init} is a rank-{held_gguf.rank} adapter with alpha {held_gguf.alpha:g}; "
+            f"train it on with lora_rank={held_gguf.rank} and lora_alpha={held_gguf.alpha:g}"
+        )
+    peft_model = get_peft_model(model, lora)
+    load_gguf_lora(peft_model, held_gguf, torch)
+    return peft_model
+
+
+def _gguf_init(init: str) -> Path | None:
+    """The GGUF adapter file ``init`` names (a distilled model or a ``.gguf`` path), if any."""
+    from dilu.llm.models import DISTILLED_MODELS
+
+    if init in DISTILLED_MODELS:
+        return DISTILLED_MODELS[init].adapter_path
+    path = Path(init)
+    return path if path.suffix == ".gguf" else None
 
 
 def _schedule(warmup: int, total: int) -> Callable[[int], float]:
