@@ -271,13 +271,15 @@ def train(
     config = config or TrainingConfig()
     torch = _require_torch()
     base_path = resolve_model_path(config.base_model)
-    recipe = {
+    recipe: dict[str, Any] = {
         "config": config.model_dump(mode="json"),
         "recipe_digest": config.recipe_digest(),
         "dataset": str(dataset),
         "dataset_digest": dataset_digest(dataset),
         "base_model_file": base_path.name,
     }
+    if config.init_adapter is not None:
+        recipe["init_adapter_sha256"] = _init_digest(config.init_adapter)
     _claim(out_dir, recipe)
 
     samples = read_samples(dataset, "train")
@@ -396,8 +398,8 @@ def _claim(out_dir: Path, recipe: dict[str, Any]) -> bool:
             held = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
             raise ConfigError(f"{path} is unreadable ({exc}); pass a new folder") from exc
-        keys = ("recipe_digest", "dataset_digest", "base_model_file")
-        changed = [k for k in keys if held.get(k) != recipe[k]]
+        keys = ("recipe_digest", "dataset_digest", "base_model_file", "init_adapter_sha256")
+        changed = [k for k in keys if held.get(k) != recipe.get(k)]
         if changed:
             raise ConfigError(
                 f"{out_dir} holds a training run with another {', '.join(changed)}; resume "
@@ -478,6 +480,15 @@ def _trainable(model: Any, config: TrainingConfig, torch: Any) -> Any:
     peft_model = get_peft_model(model, lora)
     load_gguf_lora(peft_model, held_gguf, torch)
     return peft_model
+
+
+def _init_digest(init: str) -> str | None:
+    """The SHA-256 of the adapter weights ``init`` names (a name's file can change)."""
+    from dilu._io import sha256_file
+
+    gguf = _gguf_init(init)
+    weights = gguf if gguf is not None else Path(init) / "adapter_model.safetensors"
+    return sha256_file(weights) if weights.is_file() else None
 
 
 def _gguf_init(init: str) -> Path | None:
