@@ -125,3 +125,59 @@ def test_a_student_can_drive_while_the_expert_labels_dagger():
     assert speeds == sorted(speeds, reverse=True) and speeds[0] > speeds[-1]
     assert any(s.action is not Action.SLOWER for s in out)  # the labels are the teacher's
     assert out[0].available == sorted(scene.available_actions)
+
+
+def _build(out, *extra):
+    from dilu.cli import main
+
+    # The teacher drives and labels; the student's model is named but never loaded.
+    argv = ["distill", "dataset", str(out), "--seeds", "3100-3102"]
+    argv += ["--validation-seeds", "3103", "--max-steps", "4", "--explore", "0.5", *extra]
+    return main(argv)
+
+
+def test_a_killed_build_resumes_to_the_dataset_an_unbroken_one_writes(
+    tmp_path, monkeypatch, capsys
+):
+    from dilu.distill.dataset import BUILD_DIR, DatasetBuild
+
+    whole = tmp_path / "whole"
+    assert _build(whole) == 0
+    assert not (whole / BUILD_DIR).exists()
+
+    record = DatasetBuild.record
+    calls = []
+
+    def killed_after_two(self, *args):
+        record(self, *args)
+        calls.append(args[1])
+        if len(calls) == 2:
+            raise KeyboardInterrupt  # as if killed right after the second episode's log line
+
+    monkeypatch.setattr(DatasetBuild, "record", killed_after_two)
+    broken = tmp_path / "broken"
+    assert _build(broken) == 130
+    assert calls == [3100, 3101] and not (broken / "dataset.json").exists()
+    monkeypatch.setattr(DatasetBuild, "record", record)
+
+    # Other options do not resume it; the same ones drive only the two episodes left.
+    assert _build(broken, "--explore", "0.2") == 2
+    assert "another explore" in capsys.readouterr().err
+    driven = []
+    monkeypatch.setattr(
+        DatasetBuild, "record", lambda self, *a: (driven.append(a[1]), record(self, *a))
+    )
+    assert _build(broken) == 0
+    assert driven == [3102, 3103]
+    for name in ("train.jsonl", "validation.jsonl"):
+        assert (broken / name).read_bytes() == (whole / name).read_bytes()
+    assert not (broken / BUILD_DIR).exists()
+
+
+def test_a_build_never_writes_into_a_folder_holding_other_files(tmp_path, capsys):
+    folder = tmp_path / "notes"
+    folder.mkdir()
+    (folder / "mine.txt").write_text("keep")
+    assert _build(folder) == 2
+    assert "not empty and holds no dataset" in capsys.readouterr().err
+    assert sorted(p.name for p in folder.iterdir()) == ["mine.txt"]

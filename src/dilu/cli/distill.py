@@ -137,8 +137,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _dataset(args: argparse.Namespace) -> int:
+    import functools
+
     from dilu.agent import DriverAgent
     from dilu.distill.dataset import (
+        DatasetBuild,
         DistillSample,
         check_seeds,
         expert_samples,
@@ -161,11 +164,30 @@ def _dataset(args: argparse.Namespace) -> int:
         raise ConfigError(f"--explore must be a probability below 1, got {args.explore}")
     if args.few_shot < 0:
         raise ConfigError(f"--few-shot must be >= 0, got {args.few_shot}")
-    if args.out.exists() and (args.out / "dataset.json").exists():
-        raise ConfigError(f"{args.out} already holds a dataset; pass a new folder")
     memories = [FaissMemoryStore.open(m) for m in args.memory]
     recall = memories[0] if memories and args.few_shot else None
     style = PromptStyle(description=args.description, risk_facts=args.description == "brief")
+    settings = args.setting or ["lane-4-density-2"]
+    episodes = seeds + held
+    recipe = {
+        "command": "dilu distill dataset",
+        "expert": args.expert,
+        "horizon": args.horizon if args.expert == "lookahead" else None,
+        "seeds": f"{min(seeds)}-{max(seeds)} ({len(seeds)})" if seeds else None,
+        "validation_seeds": held,
+        "memories": [str(m) for m in args.memory],
+        "settings": settings,
+        "few_shot": args.few_shot,
+        "description": args.description,
+        "answer": args.answer,
+        "explore": args.explore,
+        "max_steps": args.max_steps,
+        "base": args.base,
+        "student_lora": args.student_lora,
+    }
+    # Claimed before any model loads: a finished dataset or someone's files are refused,
+    # an unfinished build of the same options is resumed.
+    build = DatasetBuild.open(args.out, recipe, episodes)
     # The student's client: it formats nothing here and loads its model only when asked.
     agent = DriverAgent(
         LlamaCppClient(args.base, preload=False), recall, few_shot=args.few_shot, prompt=style
@@ -180,16 +202,23 @@ def _dataset(args: argparse.Namespace) -> int:
             prompt=style,
             name="student",
         )
-    settings = args.setting or ["lane-4-density-2"]
 
     def samples() -> Iterator[DistillSample]:
         for store in memories:
             yield from memory_samples(agent, store, explainer=explainer)
-        episodes = seeds + held
         if not episodes:
             return
-        with Progress(len(episodes) * len(settings), label="episodes") as bar:
+        logged = {setting: build.logged(setting) for setting in settings}
+        before = sum(len(done) for done in logged.values())
+        with Progress(len(episodes) * len(settings), label="episodes", done=before) as bar:
+            if before:
+                bar.print(f"resuming: {before} episodes logged in {args.out}/partial")
             for setting in settings:
+                done = logged[setting]
+                for episode in done:
+                    yield from episode.samples
+                if len(done) == len(episodes):
+                    continue
                 env = HighwayEnvironment(setting)
                 with env:
                     teacher = TeacherDriver()
@@ -209,23 +238,13 @@ def _dataset(args: argparse.Namespace) -> int:
                         driver=student,
                         max_steps=args.max_steps,
                         progress=lambda done, total: bar.advance(),
+                        skip=len(done),
+                        explore_state=done[-1].explore_state if done else None,
+                        on_episode=functools.partial(build.record, setting),
                     )
 
-    recipe = {
-        "command": "dilu distill dataset",
-        "expert": args.expert,
-        "horizon": args.horizon if args.expert == "lookahead" else None,
-        "seeds": f"{min(seeds)}-{max(seeds)} ({len(seeds)})" if seeds else None,
-        "validation_seeds": held,
-        "memories": [str(m) for m in args.memory],
-        "settings": settings,
-        "few_shot": args.few_shot,
-        "description": args.description,
-        "answer": args.answer,
-        "explore": args.explore,
-        "student_lora": args.student_lora,
-    }
     report = write_dataset(args.out, samples(), held, recipe=recipe)
+    build.finish()
     for split, info in report.splits.items():
         balance = ", ".join(f"{a} {n}" for a, n in info.actions.items())
         print(f"{split}: {info.samples} samples from {info.seeds} seeds ({balance})")

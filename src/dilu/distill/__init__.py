@@ -13,6 +13,7 @@ from __future__ import annotations
 from dilu.distill.dataset import (
     DATASET_FILE,
     SPLIT_FILES,
+    DatasetBuild,
     DatasetReport,
     DistillSample,
     expert_samples,
@@ -26,6 +27,7 @@ from dilu.distill.train import TrainingConfig, TrainingReport, train
 __all__ = [
     "DATASET_FILE",
     "SPLIT_FILES",
+    "DatasetBuild",
     "DatasetReport",
     "DistillSample",
     "LookaheadPlanner",

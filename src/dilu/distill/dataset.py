@@ -16,6 +16,7 @@ import json
 import random
 from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
@@ -32,10 +33,13 @@ if TYPE_CHECKING:
     from dilu.teacher import TeacherDriver
 
 __all__ = [
+    "BUILD_DIR",
     "DATASET_FILE",
     "SPLIT_FILES",
+    "DatasetBuild",
     "DatasetReport",
     "DistillSample",
+    "LoggedEpisode",
     "Split",
     "expert_samples",
     "memory_samples",
@@ -52,6 +56,7 @@ DATASET_FILE = "dataset.json"
 """The dataset folder's report: how it was made and what it holds."""
 
 ProgressCallback = Callable[[int, int], None]
+EpisodeCallback = Callable[[int, "list[DistillSample]", object], None]
 
 
 class DistillSample(BaseModel):
@@ -183,6 +188,9 @@ def expert_samples(
     max_steps: int | None = None,
     progress: ProgressCallback | None = None,
     driver: Policy | None = None,
+    skip: int = 0,
+    explore_state: object | None = None,
+    on_episode: EpisodeCallback | None = None,
 ) -> Iterator[DistillSample]:
     """Samples from episodes of ``env``: the agent's prompt, the expert's answer.
 
@@ -207,31 +215,44 @@ def expert_samples(
         max_steps: stop each episode after this many decisions.
         progress: called with (episodes done, episodes in all) after each episode.
         driver: the policy whose actions the car takes; ``None``: the expert's.
+        skip: leave out the first ``skip`` seeds (episodes an interrupted build already
+            logged); with ``explore_state``, the rest are as if all had been driven.
+        explore_state: the exploration generator's state after the skipped episodes
+            (what ``on_episode`` was given for the last of them).
+        on_episode: called after each episode, before its samples are yielded, with the
+            seed, the episode's samples and the exploration generator's state (JSON-able).
     """
     if not 0.0 <= explore < 1.0:
         raise ConfigError(f"explore must be a probability below 1, got {explore}")
     seeds = check_seeds(seeds, "expert")
+    if not 0 <= skip <= len(seeds):
+        raise ConfigError(f"skip must be between 0 and {len(seeds)} seeds, got {skip}")
     rng = random.Random(explore_seed)
+    if explore_state is not None:
+        rng.setstate(_explore_state(explore_state))
     limit = max_steps if max_steps is not None else env.max_decisions
-    for done, seed in enumerate(seeds):
+    for done, seed in enumerate(seeds[skip:], skip):
         scene: Scene = env.reset(seed)
         agent.reset()
         expert.reset()
         if driver is not None:
             driver.reset()
+        episode: list[DistillSample] = []
         step = 0
         while limit is None or step < limit:
             action = expert.decide(scene).action
             messages = agent.prompt(scene)
-            yield DistillSample(
-                messages=messages,
-                answer=explainer.explain(scene, action),
-                action=action,
-                available=sorted(scene.available_actions),
-                source=source,
-                seed=seed,
-                step=step,
-                setting=env.setting_name,
+            episode.append(
+                DistillSample(
+                    messages=messages,
+                    answer=explainer.explain(scene, action),
+                    action=action,
+                    available=sorted(scene.available_actions),
+                    source=source,
+                    seed=seed,
+                    step=step,
+                    setting=env.setting_name,
+                )
             )
             taken = action if driver is None else driver.decide(scene).action
             if explore and rng.random() < explore:
@@ -241,8 +262,22 @@ def expert_samples(
             if outcome.crashed or outcome.done:
                 break
             scene = outcome.scene
+        if on_episode is not None:
+            version, internal, gauss = rng.getstate()
+            on_episode(seed, episode, [version, list(internal), gauss])
+        yield from episode
         if progress is not None:
             progress(done + 1, len(seeds))
+
+
+def _explore_state(state: object) -> tuple[object, ...]:
+    """A `random.Random` state back from its JSON form (``[version, [ints], gauss]``)."""
+    if not isinstance(state, (list, tuple)) or len(state) != 3:
+        raise ConfigError(f"not an exploration generator's state: {str(state)[:60]}")
+    version, internal, gauss = state
+    if not isinstance(internal, (list, tuple)):
+        raise ConfigError("not an exploration generator's state: its second part is no list")
+    return (version, tuple(internal), gauss)
 
 
 def memory_samples(
@@ -321,6 +356,130 @@ def write_dataset(
     with atomic_write(folder / DATASET_FILE) as f:
         f.write(report.model_dump_json(indent=2).encode())
     return report
+
+
+BUILD_DIR = "partial"
+"""Where an unfinished `dilu distill dataset` keeps its recipe and finished episodes."""
+
+
+@dataclass(frozen=True)
+class LoggedEpisode:
+    """One expert episode an unfinished build has logged.
+
+    Attributes:
+        seed: the episode's seed.
+        samples: its samples, in order.
+        explore_state: the exploration generator's state after it (JSON form).
+    """
+
+    seed: int
+    samples: list[DistillSample]
+    explore_state: object
+
+
+class DatasetBuild:
+    """A dataset folder being built: its recipe and each finished episode, so a kill resumes.
+
+    ``partial/recipe.json`` holds the options and the episodes to drive;
+    ``partial/episodes.jsonl.gz`` gets one line per finished expert episode (setting, seed,
+    samples, exploration state), flushed to disk before the next episode starts. A build
+    killed at any moment and run again with the same options drives only the episodes
+    not logged, from the logged exploration state, so it writes the dataset an
+    uninterrupted build writes (up to the student's floating-point near-ties).
+    `finish` removes ``partial/`` once the splits and ``dataset.json`` are written.
+    """
+
+    def __init__(self, folder: Path, plan: dict[str, object], episodes: Sequence[int]) -> None:
+        self.folder = folder
+        self.plan = plan
+        self.episodes = list(episodes)
+        self._dir = folder / BUILD_DIR
+        self._log = self._dir / "episodes.jsonl.gz"
+
+    @classmethod
+    def open(cls, folder: Path, recipe: dict[str, object], episodes: Sequence[int]) -> DatasetBuild:
+        """Start a build in ``folder``, or resume the unfinished one it holds.
+
+        Raises:
+            ConfigError: ``folder`` is a file, holds a finished dataset, holds an unfinished
+                one with other options, or holds something else.
+        """
+        from dilu._io import atomic_write_json
+
+        plan: dict[str, object] = json.loads(
+            json.dumps({"recipe": recipe, "episodes": list(episodes)})
+        )
+        build = cls(folder, plan, episodes)
+        if folder.is_file():
+            raise ConfigError(f"{folder} is a file; pass a folder for the dataset")
+        if (folder / DATASET_FILE).exists():
+            raise ConfigError(f"{folder} already holds a dataset; pass a new folder")
+        held_path = build._dir / "recipe.json"
+        if held_path.is_file():
+            try:
+                held = json.loads(held_path.read_text(encoding="utf-8"))
+            except (OSError, json.JSONDecodeError) as exc:
+                raise ConfigError(f"{held_path} is unreadable ({exc}); pass a new folder") from exc
+            if held != plan:
+                old = {**held.get("recipe", {}), "episodes": held.get("episodes")}
+                new = {**recipe, "episodes": plan["episodes"]}
+                changed = sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
+                raise ConfigError(
+                    f"{folder} holds an unfinished dataset built with another "
+                    f"{', '.join(changed)}; rerun with its options to resume it, or pass a "
+                    "new folder"
+                )
+            return build
+        if folder.exists() and any(folder.iterdir()):
+            raise ConfigError(
+                f"{folder} is not empty and holds no dataset; pass a new or empty folder"
+            )
+        build._dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(held_path, plan)
+        return build
+
+    def logged(self, setting: str) -> list[LoggedEpisode]:
+        """The episodes of ``setting`` logged so far, in the order they were driven.
+
+        Raises:
+            ConfigError: the log's episodes are not the start of the planned ones.
+        """
+        from dilu._io import read_lines
+
+        out = []
+        for line in read_lines(self._log):
+            entry = json.loads(line)
+            if entry["setting"] != setting:
+                continue
+            samples = [DistillSample.from_chat(s) for s in entry["samples"]]
+            out.append(LoggedEpisode(int(entry["seed"]), samples, entry["state"]))
+        planned = self.episodes
+        if [e.seed for e in out] != planned[: len(out)]:
+            raise ConfigError(
+                f"{self._log} logs episodes {[e.seed for e in out][:5]}... of {setting}, "
+                f"not the start of the planned {planned[:5]}...; pass a new folder"
+            )
+        return out
+
+    def record(
+        self, setting: str, seed: int, samples: Sequence[DistillSample], state: object
+    ) -> None:
+        """Log one finished episode (flushed to disk before this returns)."""
+        from dilu._io import append_line
+
+        entry = {
+            "setting": setting,
+            "seed": seed,
+            "state": state,
+            "samples": [s.to_chat() for s in samples],
+        }
+        append_line(self._log, json.dumps(entry, ensure_ascii=False))
+
+    def finish(self) -> None:
+        """Remove the build's log once the dataset is written."""
+        import shutil
+
+        shutil.rmtree(self._dir, ignore_errors=True)
 
 
 def _split_report(items: Sequence[DistillSample]) -> SplitReport:
