@@ -1,4 +1,4 @@
-"""The distilled model dilu ships: SmolLM2-135M with the driving adapter of docs/distill.md."""
+"""The distilled models dilu ships: SmolLM2-135M with the driving adapters of docs/distill.md."""
 
 from __future__ import annotations
 
@@ -11,10 +11,11 @@ from dilu.llm.models import DISTILLED_MODELS, PACKAGED_MODELS, resolve_model_fil
 from dilu.prompt import PromptStyle
 from dilu.types import DecodeStatus
 
-NAME = "smollm2-135m-driver"
+NAMES = ["smollm2-135m-driver", "smollm2-135m-driver-r2"]
 
 
-def test_the_shipped_adapter_matches_its_record() -> None:
+@pytest.mark.parametrize("NAME", NAMES)
+def test_the_shipped_adapter_matches_its_record(NAME: str) -> None:
     assert NAME in DISTILLED_MODELS, "the package ships the adapter (package-data llm/adapters)"
     model = DISTILLED_MODELS[NAME]
     assert model.base in PACKAGED_MODELS
@@ -27,9 +28,17 @@ def test_the_shipped_adapter_matches_its_record() -> None:
     assert record["dataset"]["recipe"]["description"] == "brief"
 
 
+def test_round_two_was_trained_on_from_the_round_one_adapter_dilu_ships() -> None:
+    r1, r2 = (DISTILLED_MODELS[name] for name in NAMES)
+    recipe = r2.record()["recipe"]
+    assert recipe["config"]["init_adapter"] == r1.name
+    assert recipe["init_adapter_sha256"] == sha256_file(r1.adapter_path)
+
+
 @pytest.mark.llama
 @pytest.mark.slow
-def test_the_distilled_model_answers_a_brief_question_with_a_decision() -> None:
+@pytest.mark.parametrize("NAME", NAMES)
+def test_the_distilled_model_answers_a_brief_question_with_a_decision(NAME: str) -> None:
     from dilu.llm.llama_cpp import LlamaCppClient
 
     llm = LlamaCppClient(NAME, n_threads=1, max_tokens=48)

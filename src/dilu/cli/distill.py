@@ -133,6 +133,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--check", type=int, default=40, help="validation prompts to compare torch and GGUF on"
     )
     ex.add_argument("--dataset", type=Path, default=None, help="default: the run's dataset")
+    ex.add_argument(
+        "--outtype",
+        choices=["f16", "f32", "bf16", "q8_0"],
+        default="f16",
+        help="the adapter's tensor type (default f16; q8_0 is about half the size)",
+    )
     ex.set_defaults(func=_export)
 
 
@@ -302,7 +308,7 @@ def _train(args: argparse.Namespace) -> int:
 def _export(args: argparse.Namespace) -> int:
     from dilu.distill.export import check_agreement, export_adapter
 
-    record = export_adapter(args.run, args.out)
+    record = export_adapter(args.run, args.out, outtype=args.outtype)
     print(f"wrote {args.out} ({record.bytes / 1e6:.1f} MB, sha256 {record.sha256[:12]})")
     if args.check:
         agreement = check_agreement(args.run, args.out, dataset=args.dataset, limit=args.check)

@@ -433,7 +433,15 @@ DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
                 name="smollm2-135m-driver",
                 base="smollm2-135m",
                 adapter="smollm2-135m-driver.gguf",
-                description="SmolLM2-135M with the distilled driving adapter (docs/distill.md)",
+                description="SmolLM2-135M with the round-1 distilled driving adapter "
+                "(docs/distill.md)",
+            ),
+            DistilledModel(
+                name="smollm2-135m-driver-r2",
+                base="smollm2-135m",
+                adapter="smollm2-135m-driver-r2.gguf",
+                description="SmolLM2-135M with the round-2 adapter: round 1 trained on with "
+                "the scenes it drove into and the corrections of its crashes (docs/distill.md)",
             ),
         )
         if m.adapter_path.is_file()
