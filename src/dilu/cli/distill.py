@@ -214,13 +214,13 @@ def _dataset(args: argparse.Namespace) -> int:
             yield from memory_samples(agent, store, explainer=explainer)
         if not episodes:
             return
-        logged = {setting: build.logged(setting) for setting in settings}
-        before = sum(len(done) for done in logged.values())
+        logged = build.logged()
+        before = sum(len(logged.get(setting, [])) for setting in settings)
         with Progress(len(episodes) * len(settings), label="episodes", done=before) as bar:
             if before:
                 bar.print(f"resuming: {before} episodes logged in {args.out}/partial")
             for setting in settings:
-                done = logged[setting]
+                done = logged.get(setting, [])
                 for episode in done:
                     yield from episode.samples
                 if len(done) == len(episodes):

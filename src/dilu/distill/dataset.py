@@ -18,7 +18,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -404,61 +404,54 @@ class DatasetBuild:
             ConfigError: ``folder`` is a file, holds a finished dataset, holds an unfinished
                 one with other options, or holds something else.
         """
-        from dilu._io import atomic_write_json
+        from dilu.distill.folders import claim_folder
 
         plan: dict[str, object] = json.loads(
             json.dumps({"recipe": recipe, "episodes": list(episodes)})
         )
         build = cls(folder, plan, episodes)
-        if folder.is_file():
-            raise ConfigError(f"{folder} is a file; pass a folder for the dataset")
         if (folder / DATASET_FILE).exists():
             raise ConfigError(f"{folder} already holds a dataset; pass a new folder")
-        held_path = build._dir / "recipe.json"
-        if held_path.is_file():
-            try:
-                held = json.loads(held_path.read_text(encoding="utf-8"))
-            except (OSError, json.JSONDecodeError) as exc:
-                raise ConfigError(f"{held_path} is unreadable ({exc}); pass a new folder") from exc
-            if held != plan:
-                old = {**held.get("recipe", {}), "episodes": held.get("episodes")}
-                new = {**recipe, "episodes": plan["episodes"]}
-                changed = sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
-                raise ConfigError(
-                    f"{folder} holds an unfinished dataset built with another "
-                    f"{', '.join(changed)}; rerun with its options to resume it, or pass a "
-                    "new folder"
-                )
-            return build
-        if folder.exists() and any(folder.iterdir()):
-            raise ConfigError(
-                f"{folder} is not empty and holds no dataset; pass a new or empty folder"
-            )
-        build._dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(held_path, plan)
+
+        def differences(held: dict[str, Any]) -> list[str]:
+            if held == plan:
+                return []
+            old = {**held.get("recipe", {}), "episodes": held.get("episodes")}
+            new = {**recipe, "episodes": plan["episodes"]}
+            return sorted(k for k in {*old, *new} if old.get(k) != new.get(k))
+
+        claim_folder(
+            folder,
+            build._dir / "recipe.json",
+            plan,
+            differences,
+            kind="dataset",
+            held_as="an unfinished dataset built",
+            resume="rerun with its options to resume it",
+        )
         return build
 
-    def logged(self, setting: str) -> list[LoggedEpisode]:
-        """The episodes of ``setting`` logged so far, in the order they were driven.
+    def logged(self) -> dict[str, list[LoggedEpisode]]:
+        """The episodes logged so far, per setting, in the order they were driven.
 
         Raises:
-            ConfigError: the log's episodes are not the start of the planned ones.
+            ConfigError: a setting's logged episodes are not the start of the planned ones.
         """
         from dilu._io import read_lines
 
-        out = []
+        out: dict[str, list[LoggedEpisode]] = {}
         for line in read_lines(self._log):
             entry = json.loads(line)
-            if entry["setting"] != setting:
-                continue
             samples = [DistillSample.from_chat(s) for s in entry["samples"]]
-            out.append(LoggedEpisode(int(entry["seed"]), samples, entry["state"]))
-        planned = self.episodes
-        if [e.seed for e in out] != planned[: len(out)]:
-            raise ConfigError(
-                f"{self._log} logs episodes {[e.seed for e in out][:5]}... of {setting}, "
-                f"not the start of the planned {planned[:5]}...; pass a new folder"
-            )
+            episode = LoggedEpisode(int(entry["seed"]), samples, entry["state"])
+            out.setdefault(entry["setting"], []).append(episode)
+        for setting, done in out.items():
+            seeds = [e.seed for e in done]
+            if seeds != self.episodes[: len(done)]:
+                raise ConfigError(
+                    f"{self._log} logs episodes {seeds[:5]}... of {setting}, not the start "
+                    f"of the planned {self.episodes[:5]}...; pass a new folder"
+                )
         return out
 
     def record(

@@ -390,30 +390,18 @@ def train(
 
 def _claim(out_dir: Path, recipe: dict[str, Any]) -> bool:
     """Create the run folder, or check that the run it holds has this recipe."""
-    if out_dir.is_file():
-        raise ConfigError(f"{out_dir} is a file; pass a folder for the training run")
-    path = out_dir / _RECIPE
-    if path.exists():
-        try:
-            held = json.loads(path.read_text())
-        except (OSError, json.JSONDecodeError) as exc:
-            raise ConfigError(f"{path} is unreadable ({exc}); pass a new folder") from exc
-        keys = ("recipe_digest", "dataset_digest", "base_model_file", "init_adapter_sha256")
-        changed = [k for k in keys if held.get(k) != recipe.get(k)]
-        if changed:
-            raise ConfigError(
-                f"{out_dir} holds a training run with another {', '.join(changed)}; resume "
-                "it with the same options and dataset, or pass a new folder"
-            )
-        return True
-    if out_dir.exists() and any(out_dir.iterdir()):
-        raise ConfigError(
-            f"{out_dir} is not empty and holds no training run; pass a new or empty folder"
-        )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path) as f:
-        f.write(json.dumps(recipe, indent=2).encode())
-    return False
+    from dilu.distill.folders import claim_folder
+
+    keys = ("recipe_digest", "dataset_digest", "base_model_file", "init_adapter_sha256")
+    return claim_folder(
+        out_dir,
+        out_dir / _RECIPE,
+        recipe,
+        lambda held: [k for k in keys if held.get(k) != recipe.get(k)],
+        kind="training run",
+        held_as="a training run",
+        resume="resume it with the same options and dataset",
+    )
 
 
 def _device(torch: Any, choice: str) -> Any:
