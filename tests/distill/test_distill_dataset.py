@@ -7,7 +7,13 @@ import pytest
 from dilu.agent import DriverAgent
 from dilu.config import PROTOCOL_SEEDS
 from dilu.decode import FinalLineDecoder
-from dilu.distill import expert_samples, memory_samples, read_samples, write_dataset
+from dilu.distill import (
+    expert_samples,
+    memory_samples,
+    merge_datasets,
+    read_samples,
+    write_dataset,
+)
 from dilu.envs.highway import HighwayEnvironment
 from dilu.errors import ConfigError
 from dilu.memory import load_seed_experiences
@@ -72,6 +78,37 @@ def test_split_by_seed_dedupe_and_balance(tmp_path, samples):
     line = json.loads((tmp_path / "ds" / "train.jsonl").read_text().splitlines()[0])
     assert [m["role"] for m in line["messages"]] == ["system", "user", "assistant"]
     assert train[0] == samples[0]
+
+
+def test_merged_rounds_keep_their_splits_and_name_their_sources(tmp_path, samples):
+    first, second = samples[:4], samples[4:]
+    write_dataset(tmp_path / "r1", first, [], recipe={"round": 1})
+    write_dataset(tmp_path / "r2", second + first[:2], [3001], recipe={"round": 2})
+    report = merge_datasets(tmp_path / "all", [tmp_path / "r1", tmp_path / "r2"])
+    merged = tmp_path / "all"
+    assert read_samples(merged, "train") == first and read_samples(merged, "validation") == second
+    assert report.duplicates_dropped == 2
+    sources = report.recipe["sources"]
+    assert [s["recipe"] for s in sources] == [{"round": 1}, {"round": 2}]
+    assert all(len(s["digest"]) == 16 for s in sources)
+
+
+def test_a_merge_refuses_leaks_unfinished_sources_and_used_folders(tmp_path, samples):
+    write_dataset(tmp_path / "a", samples, [3001])
+    write_dataset(tmp_path / "b", samples, [])
+    with pytest.raises(ConfigError, match=r"validation seeds in one dataset"):
+        merge_datasets(tmp_path / "out", [tmp_path / "a", tmp_path / "b"])
+    (tmp_path / "half").mkdir()
+    with pytest.raises(ConfigError, match="not a finished dataset"):
+        merge_datasets(tmp_path / "out", [tmp_path / "a", tmp_path / "half"])
+    with pytest.raises(ConfigError, match="at least two"):
+        merge_datasets(tmp_path / "out", [tmp_path / "a"])
+    write_dataset(tmp_path / "c", samples[:4], [])
+    (tmp_path / "used").mkdir()
+    (tmp_path / "used" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="not empty"):
+        merge_datasets(tmp_path / "used", [tmp_path / "a", tmp_path / "c"])
+    assert sorted(p.name for p in (tmp_path / "used").iterdir()) == ["notes.txt"]
 
 
 def test_memories_become_samples_with_the_stored_decision():
@@ -181,3 +218,17 @@ def test_a_build_never_writes_into_a_folder_holding_other_files(tmp_path, capsys
     assert _build(folder) == 2
     assert "not empty and holds no dataset" in capsys.readouterr().err
     assert sorted(p.name for p in folder.iterdir()) == ["mine.txt"]
+
+
+def test_dilu_distill_merge_prints_the_merged_balance(tmp_path, samples, capsys):
+    from dilu.cli import main
+
+    write_dataset(tmp_path / "r1", samples[:4], [])
+    write_dataset(tmp_path / "r2", samples, [3001])
+    out = tmp_path / "all"
+    assert main(["distill", "merge", str(out), str(tmp_path / "r1"), str(tmp_path / "r2")]) == 0
+    printed = capsys.readouterr().out
+    assert "train: 4 samples from 1 seeds" in printed and "validation: 4 samples" in printed
+    assert "dropped 4 repeated prompts" in printed
+    assert main(["distill", "merge", str(out), str(tmp_path / "r1"), str(tmp_path / "r2")]) == 2
+    assert "not empty" in capsys.readouterr().err

@@ -126,6 +126,29 @@ def test_a_run_killed_mid_training_resumes_to_the_same_weights(tmp_path, dataset
         assert (a[name] - b[name]).abs().max().item() < 1e-6, name
 
 
+def test_oversampled_actions_weigh_once_per_repeat(tmp_path, dataset, tiny_base):
+    from dilu.distill import read_samples
+    from dilu.errors import ConfigError
+
+    actions = [s.action.name for s in read_samples(dataset, "train")]
+    rare = min(set(actions), key=actions.count)
+    config = _config(tiny_base, oversample={rare: 3}, epochs=0.5)
+    report = train(dataset, tmp_path / "run", config, stop_after=1)
+    assert report.samples == len(actions) + 2 * actions.count(rare)
+    # No oversampling is the recipe of the runs recorded before the option existed.
+    assert _config(tiny_base).recipe_digest() == _config(tiny_base, oversample={}).recipe_digest()
+    assert config.recipe_digest() != _config(tiny_base, epochs=0.5).recipe_digest()
+    with pytest.raises(ValueError, match="not an action"):
+        _config(tiny_base, oversample={"LANE_UP": 2})
+    with pytest.raises(ValueError, match="1 to 100"):
+        _config(tiny_base, oversample={rare: 0})
+    from dilu.cli.distill import _oversample
+
+    assert _oversample(["lane_left=3", "LANE_RIGHT = 2"]) == {"LANE_LEFT": 3, "LANE_RIGHT": 2}
+    with pytest.raises(ConfigError, match="ACTION=K"):
+        _oversample(["LANE_LEFT"])
+
+
 def test_another_recipe_in_the_same_folder_is_refused(tmp_path, dataset, tiny_base):
     from dilu.errors import ConfigError
 

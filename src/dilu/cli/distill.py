@@ -7,8 +7,12 @@ import json
 import sys
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from dilu.errors import ConfigError
+
+if TYPE_CHECKING:
+    from dilu.distill.dataset import DatasetReport
 
 __all__ = ["register"]
 
@@ -99,6 +103,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     ds.set_defaults(func=_dataset)
 
+    mg = actions.add_parser(
+        "merge",
+        help="join finished datasets into one (DAgger: train on every round's data)",
+    )
+    mg.add_argument("out", type=Path, help="the new dataset folder")
+    mg.add_argument("sources", type=Path, nargs="+", help="finished dataset folders")
+    mg.set_defaults(func=_merge)
+
     tr = actions.add_parser("train", help="fine-tune a packaged model (LoRA) on a dataset")
     tr.add_argument("dataset", type=Path)
     tr.add_argument("out", type=Path, help="the run folder (a rerun resumes it)")
@@ -110,6 +122,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     tr.add_argument("--batch", type=int, default=8, help="samples per optimizer step")
     tr.add_argument("--micro-batch", type=int, default=8, help="samples per forward pass")
     tr.add_argument("--max-samples", type=int, default=None)
+    tr.add_argument(
+        "--oversample",
+        action="append",
+        default=[],
+        metavar="ACTION=K",
+        help="repeat the samples of this action K times (repeatable), e.g. LANE_LEFT=3",
+    )
     tr.add_argument("--max-length", type=int, default=1024)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=None)
@@ -251,17 +270,39 @@ def _dataset(args: argparse.Namespace) -> int:
 
     report = write_dataset(args.out, samples(), held, recipe=recipe)
     build.finish()
+    _print_report(report, args.out)
+    return 0
+
+
+def _print_report(report: DatasetReport, out: Path) -> None:
     for split, info in report.splits.items():
         balance = ", ".join(f"{a} {n}" for a, n in info.actions.items())
         print(f"{split}: {info.samples} samples from {info.seeds} seeds ({balance})")
-    print(f"dropped {report.duplicates_dropped} repeated prompts; wrote {args.out}")
+    print(f"dropped {report.duplicates_dropped} repeated prompts; wrote {out}")
+
+
+def _merge(args: argparse.Namespace) -> int:
+    from dilu.distill.dataset import merge_datasets
+
+    _print_report(merge_datasets(args.out, args.sources), args.out)
     return 0
+
+
+def _oversample(items: list[str]) -> dict[str, int]:
+    out: dict[str, int] = {}
+    for item in items:
+        name, sep, times = item.partition("=")
+        if not sep or not times.strip().isdigit():
+            raise ConfigError(f"--oversample takes ACTION=K (e.g. LANE_LEFT=3), got {item!r}")
+        out[name.strip().upper()] = int(times)
+    return out
 
 
 def _train(args: argparse.Namespace) -> int:
     from dilu.distill.train import TrainingConfig, train
     from dilu.progress import Progress
 
+    oversample = _oversample(args.oversample)
     try:
         config = TrainingConfig(
             base_model=args.base,
@@ -272,6 +313,7 @@ def _train(args: argparse.Namespace) -> int:
             batch_size=args.batch,
             micro_batch=min(args.micro_batch, args.batch),
             max_samples=args.max_samples,
+            oversample=oversample,
             max_length=args.max_length,
             seed=args.seed,
             threads=args.threads,

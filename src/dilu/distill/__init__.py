@@ -2,7 +2,8 @@
 
 `expert_samples` and `memory_samples` turn expert rollouts and stored experiences into
 chat samples whose prompts are exactly the questions a `DriverAgent` asks;
-`write_dataset` splits them by seed and writes chat-format JSON Lines; `train`
+`write_dataset` splits them by seed and writes chat-format JSON Lines, and
+`merge_datasets` joins the datasets of several DAgger rounds; `train`
 fine-tunes a packaged GGUF model on them (LoRA, resumable); `export_adapter` turns the
 result into a GGUF LoRA adapter that `LlamaCppClient(lora=...)` applies at load.
 docs/distill.md has the measured recipe.
@@ -18,6 +19,7 @@ from dilu.distill.dataset import (
     DistillSample,
     expert_samples,
     memory_samples,
+    merge_datasets,
     read_samples,
     write_dataset,
 )
@@ -35,6 +37,7 @@ __all__ = [
     "TrainingReport",
     "expert_samples",
     "memory_samples",
+    "merge_datasets",
     "read_samples",
     "train",
     "write_dataset",

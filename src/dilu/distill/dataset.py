@@ -43,6 +43,7 @@ __all__ = [
     "Split",
     "expert_samples",
     "memory_samples",
+    "merge_datasets",
     "read_samples",
     "write_dataset",
 ]
@@ -356,6 +357,55 @@ def write_dataset(
     with atomic_write(folder / DATASET_FILE) as f:
         f.write(report.model_dump_json(indent=2).encode())
     return report
+
+
+def merge_datasets(folder: Path, sources: Sequence[Path]) -> DatasetReport:
+    """Write the union of finished datasets to ``folder``: DAgger's aggregation.
+
+    Each sample keeps the split it has in its source. A repeated prompt keeps its
+    first sample (the train samples of every source, in the order given, then the
+    validation samples). The report's recipe names each source with the digest of
+    its splits and its own recipe.
+
+    Raises:
+        ConfigError: fewer than two sources, a source is not a finished dataset, a
+            seed is a validation seed in one source and a train seed in another (the
+            validation split would then hold scenes of episodes trained on), or
+            ``folder`` is not new or empty.
+    """
+    from dilu.distill.train import dataset_digest
+
+    if len(sources) < 2:
+        raise ConfigError("give at least two datasets to merge")
+    train: list[DistillSample] = []
+    validation: list[DistillSample] = []
+    described: list[dict[str, object]] = []
+    for source in sources:
+        if not (source / DATASET_FILE).is_file():
+            raise ConfigError(
+                f"{source} is not a finished dataset (no {DATASET_FILE}); build it with "
+                "'dilu distill dataset' first"
+            )
+        report = DatasetReport.model_validate_json((source / DATASET_FILE).read_text())
+        train += read_samples(source, "train")
+        if (source / SPLIT_FILES["validation"]).is_file():
+            validation += read_samples(source, "validation")
+        described.append(
+            {"path": str(source), "digest": dataset_digest(source), "recipe": report.recipe}
+        )
+    held = {s.seed for s in validation if s.seed is not None}
+    leaked = sorted(held & {s.seed for s in train if s.seed is not None})
+    if leaked:
+        raise ConfigError(
+            f"seeds {leaked[:5]} are validation seeds in one dataset and train seeds in "
+            "another; merge datasets whose validation seeds are held out in all of them"
+        )
+    if folder.exists() and not folder.is_dir():
+        raise ConfigError(f"{folder} is a file; pass a folder for the dataset")
+    if folder.exists() and any(folder.iterdir()):
+        raise ConfigError(f"{folder} is not empty; pass a new or empty folder for the merge")
+    recipe: dict[str, object] = {"command": "dilu distill merge", "sources": described}
+    return write_dataset(folder, [*train, *validation], held, recipe=recipe)
 
 
 BUILD_DIR = "partial"

@@ -32,11 +32,19 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
 from dilu._io import append_line, atomic_write, fsync_dir, read_lines
 from dilu.distill.dataset import SPLIT_FILES, DistillSample, read_samples
 from dilu.errors import ConfigError, MissingDependencyError
+from dilu.types import Action
 
 if TYPE_CHECKING:
     from dilu.llm.llama_cpp import LlamaCppClient
@@ -83,6 +91,9 @@ class TrainingConfig(BaseModel):
         batch_size: samples per optimizer step.
         micro_batch: samples per forward pass (the step accumulates the rest).
         max_samples: use at most this many train samples (the first of a fixed shuffle).
+        oversample: repeat the train samples of these actions this many times each
+            (``{"LANE_LEFT": 3, "LANE_RIGHT": 3}``), so a rare decision weighs more; the
+            repeats count towards the steps of an epoch. Empty: every sample once.
         max_length: drop samples longer than this many tokens.
         warmup_steps: linear warm-up steps before the cosine decay.
         seed: seeds the data order, LoRA's initialisation and dropout.
@@ -108,6 +119,7 @@ class TrainingConfig(BaseModel):
     batch_size: int = Field(8, ge=1, le=4096)
     micro_batch: int = Field(8, ge=1, le=4096)
     max_samples: int | None = Field(None, ge=1)
+    oversample: dict[str, int] = Field(default_factory=dict)
     max_length: int = Field(1024, ge=16)
     warmup_steps: int = Field(10, ge=0)
     seed: int = 0
@@ -117,6 +129,17 @@ class TrainingConfig(BaseModel):
     checkpoint_every: int = Field(20, ge=1)
     validation_samples: int = Field(200, ge=0)
     init_adapter: str | None = None
+
+    @field_validator("oversample")
+    @classmethod
+    def _known_actions(cls, value: dict[str, int]) -> dict[str, int]:
+        names = [a.name for a in Action]
+        for name, times in value.items():
+            if name not in names:
+                raise ValueError(f"oversample names {name!r}, not an action; use one of {names}")
+            if not 1 <= times <= 100:
+                raise ValueError(f"oversample {name} must be 1 to 100 repeats, got {times}")
+        return dict(sorted(value.items()))
 
     @model_validator(mode="after")
     def _micro_fits(self) -> TrainingConfig:
@@ -129,6 +152,8 @@ class TrainingConfig(BaseModel):
     def recipe_digest(self) -> str:
         """A digest of every option that changes the result (threads and device do not)."""
         data = self.model_dump(exclude={"threads", "device", "checkpoint_every"})
+        if not self.oversample:
+            del data["oversample"]  # runs recorded before the option keep their digest
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -151,7 +176,8 @@ class TrainingReport(BaseModel):
         adapter_dir: where the result is.
         base_model: the base GGUF file trained on.
         steps: optimizer steps taken.
-        samples: train samples used (after ``max_samples`` and ``max_length``).
+        samples: train samples used (after ``max_samples`` and ``max_length``; an
+            oversampled sample counts once per repeat).
         skipped_too_long: samples dropped for exceeding ``max_length``.
         first_loss: mean answer loss of the first step.
         final_loss: mean answer loss of the last ten steps.
@@ -287,6 +313,7 @@ def train(
     random.Random(config.seed).shuffle(order)
     if config.max_samples is not None:
         order = order[: config.max_samples]
+    order = [i for i in order for _ in range(config.oversample.get(samples[i].action.name, 1))]
     client = LlamaCppClient(base_path, n_ctx=max(config.max_length, 512), n_threads=1)
     try:
         encoded, skipped = tokenize_samples(client, [samples[i] for i in order], config.max_length)
