@@ -156,7 +156,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--outtype",
         choices=["f16", "f32", "bf16", "q8_0"],
         default="f16",
-        help="the adapter's tensor type (default f16; q8_0 is about half the size)",
+        help="the adapter's tensor type (default f16; q8_0: round 2's adapter 7.6 MB, not 9.8)",
     )
     ex.set_defaults(func=_export)
 
