@@ -41,6 +41,7 @@ __all__ = [
     "DistillSample",
     "LoggedEpisode",
     "Split",
+    "dataset_digest",
     "expert_samples",
     "memory_samples",
     "merge_datasets",
@@ -359,6 +360,17 @@ def write_dataset(
     return report
 
 
+def dataset_digest(folder: Path) -> str:
+    """A digest of a dataset folder's split files (what a run's recipe pins)."""
+    digest = hashlib.sha256()
+    for path in (folder / SPLIT_FILES["train"], folder / SPLIT_FILES["validation"]):
+        if path.is_file():
+            with open(path, "rb") as f:
+                while chunk := f.read(1 << 20):
+                    digest.update(chunk)
+    return digest.hexdigest()[:16]
+
+
 def merge_datasets(folder: Path, sources: Sequence[Path]) -> DatasetReport:
     """Write the union of finished datasets to ``folder``: DAgger's aggregation.
 
@@ -373,8 +385,6 @@ def merge_datasets(folder: Path, sources: Sequence[Path]) -> DatasetReport:
             validation split would then hold scenes of episodes trained on), or
             ``folder`` is not new or empty.
     """
-    from dilu.distill.train import dataset_digest
-
     if len(sources) < 2:
         raise ConfigError("give at least two datasets to merge")
     train: list[DistillSample] = []

@@ -42,7 +42,7 @@ from pydantic import (
 )
 
 from dilu._io import append_line, atomic_write, fsync_dir, read_lines
-from dilu.distill.dataset import SPLIT_FILES, DistillSample, read_samples
+from dilu.distill.dataset import SPLIT_FILES, DistillSample, dataset_digest, read_samples
 from dilu.errors import ConfigError, MissingDependencyError
 from dilu.types import Action
 
@@ -220,17 +220,6 @@ def _require_torch() -> Any:
             exc.name or "torch", "distill", "Fine-tuning (dilu.distill.train)"
         ) from exc
     return torch
-
-
-def dataset_digest(folder: Path) -> str:
-    """A digest of a dataset folder's split files (what a run's recipe pins)."""
-    digest = hashlib.sha256()
-    for path in (folder / SPLIT_FILES["train"], folder / SPLIT_FILES["validation"]):
-        if path.is_file():
-            with open(path, "rb") as f:
-                while chunk := f.read(1 << 20):
-                    digest.update(chunk)
-    return digest.hexdigest()[:16]
 
 
 def tokenize_samples(
