@@ -20,7 +20,6 @@ from pathlib import Path
 from dilu.decode import FinalLineDecoder
 from dilu.distill import read_samples
 from dilu.llm.llama_cpp import LlamaCppClient
-from dilu.llm.models import resolve_model_files
 from dilu.types import Action, GenerationSettings
 
 
@@ -41,18 +40,15 @@ def main(argv: list[str] | None = None) -> int:
         samples = [s for s in samples if s.action in wanted]
     stride = max(1, len(samples) // max(1, args.limit))
     samples = samples[::stride][: args.limit]
-    base, lora = args.base, Path(args.lora)
-    if not lora.is_file():  # a distilled model's name: its base model and shipped adapter
-        base, adapter = resolve_model_files(args.lora)
-        if adapter is None:
-            parser.error(f"--lora {args.lora} is neither a file nor a distilled model's name")
-        lora = adapter
-    client = LlamaCppClient(base, lora=lora, n_threads=args.threads, max_tokens=48)
+    # A file is an adapter on --base; a distilled model's name brings its own base and adapter.
+    model, lora = (args.base, args.lora) if Path(args.lora).is_file() else (args.lora, None)
+    client = LlamaCppClient(model, lora=lora, n_threads=args.threads, max_tokens=48)
+    greedy = GenerationSettings(temperature=0.0)
     decoder = FinalLineDecoder()
     table: Counter[tuple[str, str]] = Counter()
     try:
         for sample in samples:
-            text = client.complete(sample.messages, GenerationSettings(temperature=0.0)).text
+            text = client.complete(sample.messages, greedy).text
             answer = decoder.parse(text, sample.available)
             table[sample.action.name, answer.name if answer is not None else "unparsed"] += 1
     finally:

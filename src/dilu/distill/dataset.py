@@ -410,9 +410,7 @@ def merge_datasets(folder: Path, sources: Sequence[Path]) -> DatasetReport:
             f"seeds {leaked[:5]} are validation seeds in one dataset and train seeds in "
             "another; merge datasets whose validation seeds are held out in all of them"
         )
-    if folder.exists() and not folder.is_dir():
-        raise ConfigError(f"{folder} is a file; pass a folder for the dataset")
-    if folder.exists() and any(folder.iterdir()):
+    if folder.is_dir() and any(folder.iterdir()):  # a file is refused by write_dataset
         raise ConfigError(f"{folder} is not empty; pass a new or empty folder for the merge")
     recipe: dict[str, object] = {"command": "dilu distill merge", "sources": described}
     return write_dataset(folder, [*train, *validation], held, recipe=recipe)
