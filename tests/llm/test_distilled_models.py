@@ -11,7 +11,7 @@ from dilu.llm.models import DISTILLED_MODELS, PACKAGED_MODELS, resolve_model_fil
 from dilu.prompt import PromptStyle
 from dilu.types import DecodeStatus
 
-NAMES = ["smollm2-135m-driver", "smollm2-135m-driver-r2"]
+NAMES = ["smollm2-135m-driver", "smollm2-135m-driver-r2", "smollm2-135m-driver-r4"]
 
 
 @pytest.mark.parametrize("NAME", NAMES)
@@ -25,14 +25,20 @@ def test_the_shipped_adapter_matches_its_record(NAME: str) -> None:
     assert sha256_file(adapter) == record["sha256"], "the adapter is the one measured"
     assert base.name == record["base_model"]
     assert record["recipe"]["config"]["base_model"] == model.base
-    assert record["dataset"]["recipe"]["description"] == "brief"
+    recipe = record["dataset"]["recipe"]
+    # A merged dataset (round 4) names its sources' recipes; each asked brief questions.
+    for made in recipe.get("sources", [{"recipe": recipe}]):
+        assert made["recipe"]["description"] == "brief"
 
 
-def test_round_two_was_trained_on_from_the_round_one_adapter_dilu_ships() -> None:
-    r1, r2 = (DISTILLED_MODELS[name] for name in NAMES)
-    recipe = r2.record()["recipe"]
-    assert recipe["config"]["init_adapter"] == r1.name
-    assert recipe["init_adapter_sha256"] == sha256_file(r1.adapter_path)
+@pytest.mark.parametrize(("EARLIER", "LATER"), [(NAMES[0], NAMES[1]), (NAMES[1], NAMES[2])])
+def test_each_round_was_trained_on_from_the_adapter_dilu_ships_before_it(
+    EARLIER: str, LATER: str
+) -> None:
+    earlier, later = DISTILLED_MODELS[EARLIER], DISTILLED_MODELS[LATER]
+    recipe = later.record()["recipe"]
+    assert recipe["config"]["init_adapter"] == earlier.name
+    assert recipe["init_adapter_sha256"] == sha256_file(earlier.adapter_path)
 
 
 @pytest.mark.llama

@@ -443,6 +443,13 @@ DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
                 description="SmolLM2-135M with the round-2 adapter: round 1 trained on with "
                 "the scenes it drove into and the corrections of its crashes (docs/distill.md)",
             ),
+            DistilledModel(
+                name="smollm2-135m-driver-r4",
+                base="smollm2-135m",
+                adapter="smollm2-135m-driver-r4.gguf",
+                description="SmolLM2-135M with the round-4 adapter: round 2 trained on for two "
+                "epochs over every round's DAgger data (docs/distill.md)",
+            ),
         )
         if m.adapter_path.is_file()
     }
