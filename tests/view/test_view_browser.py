@@ -22,10 +22,10 @@ webdriver = pytest.importorskip("selenium.webdriver")
 pytest.importorskip("uvicorn")
 pytest.importorskip("PIL")
 from PIL import Image  # noqa: E402
+from selenium.common.exceptions import WebDriverException  # noqa: E402
 from selenium.webdriver.chrome.options import Options  # noqa: E402
 from selenium.webdriver.chrome.service import Service  # noqa: E402
 from selenium.webdriver.common.by import By  # noqa: E402
-from selenium.webdriver.support import expected_conditions  # noqa: E402
 from selenium.webdriver.support.ui import Select, WebDriverWait  # noqa: E402
 
 from dilu.memory.faiss_store import FaissMemoryStore  # noqa: E402
@@ -113,12 +113,19 @@ def snap(driver: webdriver.Chrome, shots: Path, name: str) -> None:
 
 
 def click(driver: webdriver.Chrome, element) -> None:
-    """Click something that loads a new page, and wait until the new page is there."""
-    old = driver.find_element(By.TAG_NAME, "html")
+    """Click something that loads a new page, and wait until the new page is there.
+
+    The old page is marked with a script variable that the new document does not carry. A check
+    made while Chromium swaps the documents can fail with other errors than a stale reference
+    (it has answered "Node with given id does not belong to the document"), so any WebDriver
+    error during the wait means "not there yet".
+    """
+    driver.execute_script("window.__diluOldPage = true")
     element.click()
-    WebDriverWait(driver, 30).until(expected_conditions.staleness_of(old))
-    WebDriverWait(driver, 30).until(
-        lambda d: d.execute_script("return document.readyState") == "complete"
+    WebDriverWait(driver, 30, ignored_exceptions=(WebDriverException,)).until(
+        lambda d: d.execute_script(
+            "return window.__diluOldPage !== true && document.readyState === 'complete'"
+        )
     )
 
 
