@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.confusion import confusion_rows
 from benchmarks.teacher_success import parse_seeds
 from dilu.config import PROTOCOL_SEEDS
 from dilu.types import Action, Decision, DecisionPath, DecodeStatus, Scene
@@ -88,17 +89,6 @@ def parse_brief(question: str) -> dict[str, float]:
     return features
 
 
-def _table(labels: Sequence[str], predicted: Sequence[str]) -> list[str]:
-    names = [a.name for a in Action]
-    rows = ["| expert \\ probe | " + " | ".join(names) + " | agree |", "|---" * 7 + "|"]
-    for expert in names:
-        got = Counter(p for label, p in zip(labels, predicted, strict=True) if label == expert)
-        total = sum(got.values())
-        cells = " | ".join(str(got.get(n, 0)) for n in names)
-        rows.append(f"| {expert} | {cells} | {got.get(expert, 0)} / {total} |")
-    return rows
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("dataset", type=Path, help="a dataset folder of brief questions")
@@ -138,7 +128,7 @@ def main(argv: list[str] | None = None) -> int:
         f"validation agreement {agree} / {len(y_val)} ({agree / len(y_val):.1%}); "
         f"always {common[0]}: {common[1] / len(y_val):.1%}"
     )
-    print("\n".join(_table(y_val, predicted)))
+    print("\n".join(confusion_rows(zip(y_val, predicted, strict=True), "probe")))
     if args.curve:
         for n in (150, 300, 600, 900, 1200):
             if n > len(train):

@@ -14,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-from collections import Counter
 from pathlib import Path
 
+from benchmarks.confusion import confusion_rows
 from dilu.decode import FinalLineDecoder
 from dilu.distill import read_samples
 from dilu.llm.llama_cpp import LlamaCppClient
@@ -45,25 +45,16 @@ def main(argv: list[str] | None = None) -> int:
     client = LlamaCppClient(model, lora=lora, n_threads=args.threads, max_tokens=48)
     greedy = GenerationSettings(temperature=0.0)
     decoder = FinalLineDecoder()
-    table: Counter[tuple[str, str]] = Counter()
+    answers: list[tuple[str, str]] = []
     try:
         for sample in samples:
             text = client.complete(sample.messages, greedy).text
             answer = decoder.parse(text, sample.available)
-            table[sample.action.name, answer.name if answer is not None else "unparsed"] += 1
+            answers.append((sample.action.name, answer.name if answer is not None else "unparsed"))
     finally:
         client.close()
-    columns = [a.name for a in Action] + ["unparsed"]
     print(f"{len(samples)} samples of {args.dataset} ({args.split}), student {args.lora}")
-    print("| expert \\ student | " + " | ".join(columns) + " | agree |")
-    print("|---" * (len(columns) + 2) + "|")
-    for label in (a.name for a in Action):
-        row = [table[label, c] for c in columns]
-        if sum(row):
-            cells = " | ".join(str(n) for n in row)
-            print(f"| {label} | {cells} | {table[label, label]} / {sum(row)} |")
-    agree = sum(table[a.name, a.name] for a in Action)
-    print(f"agreement: {agree} / {len(samples)}")
+    print("\n".join(confusion_rows(answers, "student", extra=["unparsed"])))
     return 0
 
 
