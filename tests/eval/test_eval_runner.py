@@ -186,7 +186,9 @@ def test_report_only_runs_nothing(tmp_path: Path) -> None:
         [IDLE, teacher], TINY, SEEDS, env_factory=tiny_env, output=tmp_path, run=False
     )
     assert [r.key for r in report.records] == [("idle", "tiny", 101), ("idle", "tiny", 202)]
-    assert report.notes == ["Partial: 4 of 6 episodes are not recorded yet (idle: 1, teacher: 3)."]
+    assert report.notes == [
+        "Partial: 4 of 6 episodes are not recorded yet (idle: 1, teacher: 3, not begun)."
+    ]
     assert len(read_lines(tmp_path / "episodes.jsonl.gz")) == 2
 
 

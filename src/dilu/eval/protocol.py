@@ -155,16 +155,20 @@ def evaluate(
     elif todo:
         notes.append(
             f"Partial: {len(todo)} of {len(tasks)} episodes are not recorded yet "
-            f"({_missing_summary(todo)})."
+            f"({_missing_summary(todo, done)})."
         )
     return EvaluationReport(records=[done[_key(t)] for t in tasks if _key(t) in done], notes=notes)
 
 
-def _missing_summary(todo: Sequence[EpisodeTask]) -> str:
+def _missing_summary(todo: Sequence[EpisodeTask], done: dict[EpisodeKey, EpisodeRecord]) -> str:
+    """Missing episodes per agent; an agent with none recorded is said not to have begun."""
     counts: dict[str, int] = {}
     for task in todo:
         counts[task.info.name] = counts.get(task.info.name, 0) + 1
-    return ", ".join(f"{name}: {n}" for name, n in counts.items())
+    begun = {name for name, _, _ in done}
+    return ", ".join(
+        f"{name}: {n}" if name in begun else f"{name}: {n}, not begun" for name, n in counts.items()
+    )
 
 
 def run_experiment(
