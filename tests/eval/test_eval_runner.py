@@ -187,7 +187,7 @@ def test_report_only_runs_nothing(tmp_path: Path) -> None:
     )
     assert [r.key for r in report.records] == [("idle", "tiny", 101), ("idle", "tiny", 202)]
     assert report.notes == [
-        "Partial: 4 of 6 episodes are not recorded yet (idle: 1, teacher: 3, not begun)."
+        "Partial: 4 of 6 episodes are not recorded yet (idle: 1, teacher: 3; not begun: teacher)."
     ]
     assert len(read_lines(tmp_path / "episodes.jsonl.gz")) == 2
 

@@ -161,14 +161,14 @@ def evaluate(
 
 
 def _missing_summary(todo: Sequence[EpisodeTask], done: dict[EpisodeKey, EpisodeRecord]) -> str:
-    """Missing episodes per agent; an agent with none recorded is said not to have begun."""
+    """Missing episodes per agent, then the agents that have none recorded at all."""
     counts: dict[str, int] = {}
     for task in todo:
         counts[task.info.name] = counts.get(task.info.name, 0) + 1
     begun = {name for name, _, _ in done}
-    return ", ".join(
-        f"{name}: {n}" if name in begun else f"{name}: {n}, not begun" for name, n in counts.items()
-    )
+    summary = ", ".join(f"{name}: {n}" for name, n in counts.items())
+    idle = [name for name in counts if name not in begun]
+    return f"{summary}; not begun: {', '.join(idle)}" if idle else summary
 
 
 def run_experiment(
