@@ -167,8 +167,8 @@ def _missing_summary(todo: Sequence[EpisodeTask], done: dict[EpisodeKey, Episode
         counts[task.info.name] = counts.get(task.info.name, 0) + 1
     begun = {name for name, _, _ in done}
     summary = ", ".join(f"{name}: {n}" for name, n in counts.items())
-    idle = [name for name in counts if name not in begun]
-    return f"{summary}; not begun: {', '.join(idle)}" if idle else summary
+    not_begun = [name for name in counts if name not in begun]
+    return f"{summary}; not begun: {', '.join(not_begun)}" if not_begun else summary
 
 
 def run_experiment(
