@@ -30,6 +30,7 @@ __all__ = [
     "fsync_file",
     "lock_exclusive",
     "read_lines",
+    "rewrite_log",
     "sha256_file",
 ]
 
@@ -135,7 +136,9 @@ def append_line(path: Path, line: str | bytes) -> None:
     The file is locked while the line is written (``flock``, where the platform has it),
     so several processes appending to one file write whole lines. A last line (or gzip
     member) that a crash left incomplete is cut before the new one goes in, so a killed
-    writer never glues its half line to the next one.
+    writer never glues its half line to the next one. A writer that waited for the lock
+    while the file was replaced by a rewritten one (`rewrite_log`, holding the same lock)
+    appends to the new file, not to the replaced one.
     """
     data = line.encode("utf-8") if isinstance(line, str) else line
     data = data.rstrip(b"\n") + b"\n"
@@ -143,9 +146,8 @@ def append_line(path: Path, line: str | bytes) -> None:
     if packed:
         data = gzip.compress(data, compresslevel=6, mtime=0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+    fd = _open_locked(path)
     try:
-        lock_exclusive(fd)
         size = os.fstat(fd).st_size
         keep = _complete_members(os.pread(fd, size, 0)) if packed else _complete_lines(fd, size)
         if keep != size:
@@ -157,6 +159,48 @@ def append_line(path: Path, line: str | bytes) -> None:
         os.fsync(fd)
     finally:
         os.close(fd)  # releases the lock
+
+
+def _open_locked(path: Path) -> int:
+    """Open (creating) ``path`` for appending and lock it.
+
+    The descriptor is the file's current one, even when another process replaced the
+    file while this one waited for the lock.
+    """
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+        locked = lock_exclusive(fd)
+        try:
+            current = os.stat(path).st_ino
+        except FileNotFoundError:
+            current = None
+        if not locked or current == os.fstat(fd).st_ino:
+            return fd
+        os.close(fd)  # replaced while waiting: lock the new file instead
+
+
+@contextlib.contextmanager
+def rewrite_log(path: Path) -> Iterator[tuple[list[str], Path]]:
+    """Rewrite a log of `append_line` lines atomically, while no one appends to it.
+
+    Yields the log's complete lines and a temporary path beside it (ending in its
+    suffix, so `append_line` compresses it alike). When the block ends, whatever was
+    written there replaces the log; on any error it is removed and the log is left as
+    it was. The log is locked from the read to the replacement, so an `append_line`
+    of another process waits and then appends to the new file: none of its lines is
+    lost.
+
+    Raises:
+        FileNotFoundError: there is no log at ``path``.
+    """
+    fd = os.open(path, os.O_RDWR)
+    try:
+        lock_exclusive(fd)
+        lines = read_lines(path)
+        with atomic_path(path, keep_suffix=True) as tmp:
+            yield lines, tmp
+    finally:
+        os.close(fd)
 
 
 def _complete_lines(fd: int, size: int) -> int:

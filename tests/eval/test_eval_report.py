@@ -9,6 +9,7 @@ from dilu.eval.report import (
     EpisodeRecord,
     EvaluationReport,
     Quartiles,
+    compact_episode,
     fingerprint,
     summarise,
     wilson_interval,
@@ -170,6 +171,43 @@ def test_detail_levels() -> None:
     assert summary.episode is None
     assert summary.actions == [Action.IDLE] and summary.latency_s == [0.5]
     assert len(compact.model_dump_json()) < len(full.model_dump_json())
+
+
+def test_compact_records_round_scenes_and_clocks_but_not_the_series() -> None:
+    step = _step(0, Action.IDLE, speed=20.123456789, latency=0.123456789)
+    step.scene.ego.x = 101.23456789
+    step.env_seconds = 0.0123456789
+    step.decision.timings = {"llm": 0.987654321}
+    result = _episode(1, [step], EpisodeOutcome.COMPLETED)
+    record = _record(result, detail="compact")
+    assert record.episode is not None
+    kept = record.episode.steps[0]
+    assert (kept.scene.ego.x, kept.scene.ego.speed) == (101.235, 20.123)
+    assert (kept.env_seconds, kept.decision.latency_s) == (0.0123, 0.1235)
+    assert kept.decision.timings == {"llm": 0.9877}
+    assert record.speeds == [20.123456789] and record.latency_s == [0.123456789]
+    assert result.steps[0].scene.ego.x == 101.23456789, "the episode itself is not changed"
+    assert compact_episode(record.episode) == record.episode
+    assert _record(result, detail="full").episode == result
+
+
+def test_compacting_an_older_record_fills_in_its_leader_series_from_unrounded_scenes() -> None:
+    steps = [_step(i, Action.IDLE, speed=20.0) for i in range(3)]
+    for i, step in enumerate(steps):
+        leader = VehicleState(id=1, lane=1, x=10.0 * i + 45.0004, y=4.0, speed=19.9996)
+        step.scene.others = [leader]
+        step.scene.time = float(i)
+    record = _record(_episode(1, steps, EpisodeOutcome.COMPLETED), detail="full")
+    series = ("times", "positions", "leader_gaps", "leader_closing")
+    older = record.model_copy(update=dict.fromkeys(series))
+    compacted = older.compacted()
+    assert [getattr(compacted, name) for name in series] == [
+        getattr(record, name) for name in series
+    ]
+    assert compacted.exposure() == record.exposure() is not None
+    assert compacted.episode is not None and compacted.episode.steps[0].scene.others[0].x == 45.0
+    summary = record.model_copy(update={"episode": None})
+    assert summary.compacted() == summary
 
 
 def test_comparable_drops_exactly_the_volatile_fields() -> None:

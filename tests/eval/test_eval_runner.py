@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from dilu._io import read_lines
+from dilu._io import append_line, read_lines, rewrite_log
 from dilu.build import build_runner
 from dilu.config import HighwaySetting
 from dilu.envs.base import Environment
@@ -24,7 +24,7 @@ from dilu.eval import (
     evaluate,
     make_runner,
 )
-from dilu.eval.output import EpisodeLog
+from dilu.eval.output import EpisodeLog, compact_log
 from dilu.policy import ConstantPolicy, Policy
 from dilu.testing import TinyEnvironment
 from dilu.types import Action, Decision, EpisodeOutcome, Scene
@@ -364,6 +364,58 @@ def test_full_records_store_each_prompt_message_once(tmp_path: Path, scripted: A
     assert "prompt_ids" in read_lines(tmp_path / "episodes.jsonl.gz")[0]
     again = EpisodeLog(tmp_path / "episodes.jsonl.gz").load()
     assert [s.decision.prompt for r in again.values() for s in r.episode.steps] == prompts
+
+
+def test_compacting_a_log_rounds_its_scenes_and_keeps_every_record(tmp_path: Path) -> None:
+    evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path)
+    log = tmp_path / "episodes.jsonl.gz"
+    with pytest.raises(ConfigError, match="experiment.json"):
+        compact_log(tmp_path)
+    (tmp_path / "experiment.json").write_text(json.dumps({"detail": "full"}))
+    with pytest.raises(ConfigError, match="not compact"):
+        compact_log(tmp_path)
+    (tmp_path / "experiment.json").write_text(json.dumps({"detail": "compact"}))
+    # A record as compact records were written before they were rounded.
+    lines = read_lines(log)
+    data = json.loads(lines[0])
+    data["episode"]["steps"][0]["scene"]["ego"]["x"] = 12.3456789
+    log.write_bytes(
+        b"".join(gzip.compress((x + "\n").encode()) for x in [json.dumps(data), *lines[1:]])
+    )
+    before = EpisodeLog(log).load()
+
+    compact_log(tmp_path)
+    after = EpisodeLog(log).load()
+    assert list(after) == list(before)
+    first = after[("idle", "tiny", SEEDS[0])]
+    assert first.episode is not None and first.episode.steps[0].scene.ego.x == 12.346
+    for key in list(before)[1:]:
+        assert after[key] == before[key]
+    compact_log(tmp_path)
+    assert EpisodeLog(log).load() == after, "compacting again changes nothing"
+
+
+def test_an_append_waiting_for_a_rewrite_lands_in_the_new_log(tmp_path: Path) -> None:
+    log = tmp_path / "episodes.jsonl.gz"
+    append_line(log, "one")
+    with rewrite_log(log) as (lines, tmp):
+        assert lines == ["one"]
+        writer = threading.Thread(target=append_line, args=(log, "two"))
+        writer.start()
+        writer.join(timeout=0.5)
+        assert writer.is_alive(), "the append waits for the rewrite's lock"
+        append_line(tmp, "ONE")
+    writer.join(timeout=10)
+    assert read_lines(log) == ["ONE", "two"]
+
+
+def test_a_failed_rewrite_leaves_the_log_as_it_was(tmp_path: Path) -> None:
+    log = tmp_path / "episodes.jsonl.gz"
+    append_line(log, "one")
+    with pytest.raises(RuntimeError), rewrite_log(log) as (_, tmp):
+        append_line(tmp, "half")
+        raise RuntimeError("disk full")
+    assert read_lines(log) == ["one"] and [p.name for p in tmp_path.iterdir()] == [log.name]
 
 
 def test_an_older_plain_log_is_read_and_resumed(tmp_path: Path) -> None:

@@ -28,10 +28,17 @@ from typing import Any
 
 from pydantic import ValidationError
 
-from dilu._io import append_line, atomic_path, atomic_write_json, atomic_write_text, read_lines
+from dilu._io import (
+    append_line,
+    atomic_path,
+    atomic_write_json,
+    atomic_write_text,
+    read_lines,
+    rewrite_log,
+)
 from dilu.errors import ConfigError
 from dilu.eval.paired import paired_table
-from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
+from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport, summarise
 
 __all__ = [
     "EPISODES_FILE",
@@ -39,6 +46,7 @@ __all__ = [
     "MESSAGES_FILE",
     "EpisodeLog",
     "RunDirectory",
+    "compact_log",
     "compress_log",
     "environment_versions",
     "episodes_path",
@@ -216,6 +224,66 @@ def compress_log(folder: Path) -> tuple[int, int]:
         size = plain.stat().st_size
     plain.unlink()
     return size, packed.stat().st_size
+
+
+def compact_log(folder: Path) -> tuple[int, int]:
+    """Rewrite a folder's compressed log so its records keep what compact records keep now.
+
+    For folders whose experiment records at ``compact`` detail (its ``experiment.json``
+    says so), written before compact records rounded their scenes and clocks
+    (`dilu.eval.report.compact_episode`): every line is carried over in order, each
+    record compacted (`EpisodeRecord.compacted`: its episode rounded, the leader series
+    filled in where an older record lacks them), and the new log is checked to load
+    back as exactly those records, with every agent's summary on every setting (success,
+    success steps, speed, exposure...) as before, before it replaces the old one. The log is locked
+    meanwhile (`dilu._io.rewrite_log`), so a run appending to the folder waits and
+    loses nothing. Compacting a compact log again changes nothing. Returns the sizes
+    before and after, in bytes.
+
+    Raises:
+        ConfigError: the folder has no compressed log, or no experiment.json, or its
+            experiment keeps another detail, or a line is not an episode record.
+    """
+    path = folder / EPISODES_FILE
+    if not path.is_file():
+        raise ConfigError(f"{folder} holds no {EPISODES_FILE} to compact")
+    try:
+        detail = json.loads((folder / "experiment.json").read_text(encoding="utf-8"))["detail"]
+    except (OSError, ValueError, KeyError, TypeError):
+        raise ConfigError(
+            f"{folder}/experiment.json does not say the records' detail; only a folder "
+            "written by `dilu eval` can be compacted"
+        ) from None
+    if detail != "compact":
+        raise ConfigError(f"{folder} keeps {detail!r} records, not compact ones; left as it is")
+    size = path.stat().st_size
+    with rewrite_log(path) as (lines, tmp):
+        target = EpisodeLog(tmp)
+        target.messages_path = folder / MESSAGES_FILE
+        originals, expected = [], []
+        for number, line in enumerate(lines, start=1):
+            try:
+                record = EpisodeRecord.model_validate_json(line)
+            except ValidationError:
+                raise ConfigError(f"{path}, line {number}, is not an episode record") from None
+            originals.append(record)
+            expected.append(record.compacted())
+            target.append(expected[-1])
+        written = [EpisodeRecord.model_validate_json(x) for x in read_lines(tmp)]
+        if [r.model_dump() for r in written] != [r.model_dump() for r in expected]:
+            raise ConfigError(f"compacting {path} would change its records; left as it is")
+        if _summaries(originals) != _summaries(written):
+            raise ConfigError(f"compacting {path} would change its summaries; left as it is")
+    return size, path.stat().st_size
+
+
+def _summaries(records: Sequence[EpisodeRecord]) -> dict[tuple[str, str], dict[str, Any]]:
+    """The summary of each agent and setting (last record of a key wins, as on loading)."""
+    latest = {r.key: r for r in records}
+    groups: dict[tuple[str, str], list[EpisodeRecord]] = {}
+    for record in latest.values():
+        groups.setdefault((record.agent.name, record.setting), []).append(record)
+    return {group: summarise(rs).model_dump() for group, rs in groups.items()}
 
 
 def episodes_path(folder: Path) -> Path:

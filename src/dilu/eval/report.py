@@ -40,6 +40,8 @@ __all__ = [
     "HARD_BRAKE_MPS2",
     "HEADWAY_LIMIT_S",
     "LEADER_RANGE_M",
+    "SCENE_DECIMALS",
+    "TIMING_DECIMALS",
     "TTC_LIMIT_S",
     "VOLATILE_FIELDS",
     "AgentInfo",
@@ -50,6 +52,7 @@ __all__ = [
     "Exposure",
     "Quartiles",
     "Summary",
+    "compact_episode",
     "fingerprint",
     "format_cell",
     "summarise",
@@ -61,9 +64,22 @@ Detail = Literal["full", "compact", "summary"]
 
 ``full``: the whole `EpisodeResult`. ``compact`` (default): the episode without the
 prompt messages of each decision (they are rebuilt from the scenario text and the
-recalled ids, and are most of the size). ``summary``: no steps, only the per-decision
-series the metrics need.
+recalled ids, and are most of the size), its scenes' numbers rounded to
+`SCENE_DECIMALS` places and its clocks to `TIMING_DECIMALS` (`compact_episode`).
+``summary``: no steps, only the per-decision series the metrics need.
 """
+
+SCENE_DECIMALS = 3
+"""Decimal places a compact record keeps of a scene's numbers: 1 mm, 1 mm/s, 1 mrad.
+
+highway-env's positions carry 15 digits, which are most of a record's compressed size;
+a replay is compared with the record to 0.01 (`dilu.view.replay.POSITION_TOLERANCE`).
+"""
+
+TIMING_DECIMALS = 4
+"""Decimal places (0.1 ms) a compact record keeps of a step's clocks: the environment's
+seconds, the decision's latency and its timings. The record's own ``latency_s`` series
+keeps every digit."""
 
 EpisodeKey = tuple[str, str, int]
 """What identifies an episode within an evaluation: (agent, setting, seed)."""
@@ -293,9 +309,7 @@ class EpisodeRecord(_Model):
         if detail == "summary":
             kept = None
         elif detail == "compact":
-            kept = result.model_copy(deep=True)
-            for step in kept.steps:
-                step.decision.prompt = []
+            kept = compact_episode(result)
         else:
             kept = result
         times, positions, gaps, closing = _leader_series([s.scene for s in steps])
@@ -329,6 +343,26 @@ class EpisodeRecord(_Model):
             started_at=result.started_at,
             episode=kept,
         )
+
+    def compacted(self) -> EpisodeRecord:
+        """This record as a compact record is written now (see `Detail`).
+
+        The kept episode goes through `compact_episode`. A record written before records
+        kept the leader series (``times``, ``positions``, ``leader_gaps``,
+        ``leader_closing``) gets them first, from the episode's unrounded scenes, so its
+        safety exposure stays what it was. Nothing else changes.
+        """
+        if self.episode is None:
+            return self
+        update: dict[str, Any] = {"episode": compact_episode(self.episode)}
+        steps = self.episode.steps
+        series = (self.times, self.positions, self.leader_gaps, self.leader_closing)
+        if any(x is None for x in series) and len(steps) == self.decisions:
+            times, positions, gaps, closing = _leader_series([s.scene for s in steps])
+            update.update(
+                times=times, positions=positions, leader_gaps=gaps, leader_closing=closing
+            )
+        return self.model_copy(update=update)
 
     @property
     def key(self) -> EpisodeKey:
@@ -388,6 +422,36 @@ class EpisodeRecord(_Model):
                 step["decision"].pop("latency_s", None)
                 step["decision"].pop("timings", None)
         return data
+
+
+def compact_episode(result: EpisodeResult) -> EpisodeResult:
+    """``result`` as a compact record keeps it (see `Detail`); ``result`` is not changed.
+
+    Each decision's prompt messages are dropped, every number of each scene is rounded
+    to `SCENE_DECIMALS` places and the step's clocks to `TIMING_DECIMALS`. Applying it
+    twice gives what applying it once gives.
+    """
+    kept = result.model_copy(deep=True)
+    for step in kept.steps:
+        step.decision.prompt = []
+        step.scene = type(step.scene).model_validate(
+            _rounded(step.scene.model_dump(), SCENE_DECIMALS)
+        )
+        step.env_seconds = round(step.env_seconds, TIMING_DECIMALS)
+        step.decision.latency_s = round(step.decision.latency_s, TIMING_DECIMALS)
+        step.decision.timings = _rounded(step.decision.timings, TIMING_DECIMALS)
+    return kept
+
+
+def _rounded(data: Any, decimals: int) -> Any:
+    """``data`` with every float in it (in dicts, lists and tuples) rounded."""
+    if isinstance(data, float):
+        return round(data, decimals)
+    if isinstance(data, dict):
+        return {key: _rounded(value, decimals) for key, value in data.items()}
+    if isinstance(data, list | tuple):
+        return type(data)(_rounded(value, decimals) for value in data)
+    return data
 
 
 class Quartiles(_Model):
