@@ -16,11 +16,16 @@ process, each into a fresh folder:
 - ``fast-1x2``: the options of the latency work (compact description, ``reuse`` order,
   sticky examples within 0.05, flash attention, the Q4_0-embedding variant of the model),
   one episode at a time on two threads;
-- ``fast-2x1``: the same options, two episodes at once on one thread each.
+- ``fast-2x1``: the same options, two episodes at once on one thread each;
+- ``fast-2x1-shared``: ``fast-2x1`` with the embedded model shared by the episodes of each
+  worker process (``EmbeddedLLMSpec(shared=True)``): loaded once per worker, its prompt
+  cache carried from one episode to the next. The prompts are ``fast-2x1``'s, so its
+  decisions are compared with ``fast-2x1``'s on the same states.
 
 For each it prints the wall time (model loading included, as an evaluation pays it),
 decisions, decisions per second and the ratio to ``defaults``, median prompt and generated
-tokens, and the success rate and success steps of the episodes (a few episodes: a sanity
+tokens, the median seconds of prompt processing per decision, and the episodes without a
+collision and their success steps (a few episodes: a sanity
 check, not a comparison of quality; ``dilu eval`` on more seeds does that).
 
 Run on the otherwise idle machine (about 25 minutes at today's speed):
@@ -88,13 +93,28 @@ def variants() -> dict[str, tuple[AgentSpec, str, int]]:
             "process",
             2,
         ),
+        "fast-2x1-shared": (
+            agent(
+                "fast-2x1-shared",
+                EmbeddedLLMSpec(
+                    model_path="gemma3-270m-q4emb", n_threads=1, flash_attn=True, shared=True
+                ),
+                **FAST,
+            ),
+            "process",
+            2,
+        ),
     }
+
+
+REFERENCE = {"fast-2x1-shared": "fast-2x1"}
+"""The variant whose decisions another is compared with (default: ``defaults``)."""
 
 
 def same_state_decisions(
     base: Sequence[EpisodeRecord], other: Sequence[EpisodeRecord]
 ) -> tuple[int, int]:
-    """Decisions ``other`` made on a state ``defaults`` also decided on, and how many differ.
+    """Decisions ``other`` made on a state ``base`` also decided on, and how many differ.
 
     The episodes are deterministic given the seed and the actions, so the two runs share a
     state up to and including the first step whose action differs.
@@ -110,11 +130,23 @@ def same_state_decisions(
     return compared, differ
 
 
+def _prompt_seconds(records: Sequence[EpisodeRecord]) -> float | None:
+    """The median seconds a decision spent processing its prompts (the records' timings)."""
+    seconds = [
+        s.decision.timings["llm_prompt"]
+        for r in records
+        if r.episode is not None
+        for s in r.episode.steps
+        if "llm_prompt" in s.decision.timings
+    ]
+    return round(statistics.median(seconds), 2) if seconds else None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--episodes", type=int, default=4)
     ap.add_argument("--max-steps", type=int, default=8)
-    ap.add_argument("--variants", nargs="*", default=None, help="default: all four")
+    ap.add_argument("--variants", nargs="*", default=None, help="default: all of them")
     ap.add_argument("--out", type=Path, default=None, help="folder for the runs and summary.json")
     args = ap.parse_args(argv)
     if not Path(MEMORY, "MANIFEST.json").exists():
@@ -164,11 +196,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             "prompt_tokens_median": statistics.median(prompt) if prompt else 0,
             "generated_tokens_median": statistics.median(generated) if generated else 0,
             "latency_median_s": round(statistics.median(x for r in recs for x in r.latency_s), 2),
-            "succeeded": sum(r.outcome == "success" for r in recs),
+            "prompt_seconds_median": _prompt_seconds(recs),
+            "no_collision": sum(not r.crashed for r in recs),
             "success_steps": [r.success_steps for r in recs],
         }
-        if name != "defaults" and "defaults" in records:
-            compared, differ = same_state_decisions(records["defaults"], recs)
+        reference = REFERENCE.get(name, "defaults")
+        if name != reference and reference in records:
+            compared, differ = same_state_decisions(records[reference], recs)
+            row["reference"] = reference
             row["same_state_decisions"] = compared
             row["same_state_differ"] = differ
         rows.append(row)
@@ -177,9 +212,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     print()
     print(
         "| variant | runner | wall | decisions | decisions/s | x defaults | prompt tok | "
-        "generated tok | latency p50 | on defaults' states: differ / compared |"
+        "generated tok | prompt s p50 | latency p50 | "
+        "decisions on the reference's states: differ / compared |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
     for row in rows:
         ratio = (
             f"{float(row['decisions_per_s']) / float(base['decisions_per_s']):.2f}"  # type: ignore[arg-type]
@@ -187,14 +223,16 @@ def main(argv: Sequence[str] | None = None) -> int:
             else "-"
         )
         same = (
-            f"{row['same_state_differ']} / {row['same_state_decisions']}"
+            f"{row['same_state_differ']} / {row['same_state_decisions']} ({row['reference']})"
             if "same_state_decisions" in row
             else "-"
         )
         print(
             f"| {row['variant']} | {row['runner']} | {row['wall_s']} s | {row['decisions']} | "
             f"{row['decisions_per_s']} | {ratio} | {row['prompt_tokens_median']} | "
-            f"{row['generated_tokens_median']} | {row['latency_median_s']} s | {same} |"
+            f"{row['generated_tokens_median']} | {row['prompt_seconds_median']} s | "
+            f"{row['latency_median_s']} s | "
+            f"{same} |"
         )
     (out / "summary.json").write_text(json.dumps(rows, indent=1) + "\n")
     return 0

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 
 from dilu.agent import DriverAgent
 from dilu.errors import ConfigError
-from dilu.llm.specs import OpenAILLMSpec
+from dilu.llm.specs import EmbeddedLLMSpec, OpenAILLMSpec
 from dilu.specs import SEED_MEMORY
 
 if TYPE_CHECKING:
@@ -117,9 +117,9 @@ def build_driver(spec: DriverSpec, *, clients: LLMClientPool | None = None) -> D
 
     Args:
         spec: the driver.
-        clients: where a server's client comes from, shared with the other episodes of
-            a run (the pool closes it); without one, the agent gets its own client and
-            whoever holds the agent closes ``agent.llm``.
+        clients: where a server's client (or a ``shared`` embedded model's) comes from,
+            shared with the other episodes of a run (the pool closes it); without one,
+            the agent gets its own client and whoever holds the agent closes ``agent.llm``.
 
     Raises:
         ConfigError: a part is misconfigured or a file is missing.
@@ -129,9 +129,12 @@ def build_driver(spec: DriverSpec, *, clients: LLMClientPool | None = None) -> D
     memory = build_memory(spec.memory, owner=owner) if spec.memory is not None else None
     guard = build_guard(spec.safety) if spec.safety is not None else None
     llm_spec = spec.llm
-    if clients is not None and isinstance(llm_spec, OpenAILLMSpec):
-        server = llm_spec
-        llm, pooled = clients.get(server, lambda: build_llm(server)), True
+    shareable = isinstance(llm_spec, OpenAILLMSpec) or (
+        isinstance(llm_spec, EmbeddedLLMSpec) and llm_spec.shared
+    )
+    if clients is not None and shareable:
+        shared_spec = llm_spec
+        llm, pooled = clients.get(shared_spec, lambda: build_llm(shared_spec)), True
     else:
         llm, pooled = build_llm(llm_spec), False
     try:

@@ -294,7 +294,10 @@ def test_embedded_cache_and_attention_options_are_fingerprinted_only_when_set() 
     del data["fast_path"], data["safety"], data["description"], data["sticky_margin"]
     del data["max_llm_failures"], data["shot_order"], data["lessons"], data["memory_extra"]
     del data["llm"]["prompt_cache_mib"], data["llm"]["flash_attn"], data["llm"]["lora"]
+    del data["llm"]["shared"]
     assert plain.info().fingerprint == fingerprint(data)
+    shared = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, shared=True)})
+    assert shared.info().fingerprint != plain.info().fingerprint
     live_only = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, prompt_cache_mib=0)})
     assert live_only.info().fingerprint != plain.info().fingerprint
     flash = plain.model_copy(update={"llm": EmbeddedLLMSpec(n_threads=1, flash_attn=True)})

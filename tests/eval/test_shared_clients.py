@@ -49,3 +49,37 @@ def test_one_client_per_server_per_run_closed_at_the_end(monkeypatch: Any, runne
     assert len(report.records) == 3
     assert len(made) == 1, "the episodes of one run share one client"
     assert made[0][1] == [1], "the run closes it once, when it ends"
+
+
+@pytest.mark.parametrize(("shared", "clients"), [(True, 1), (False, 3)])
+def test_a_shared_embedded_model_is_loaded_once_per_run(
+    monkeypatch: Any, shared: bool, clients: int
+) -> None:
+    import dilu.build
+    from dilu.eval import EmbeddedLLMSpec
+    from dilu.llm.scripted import ScriptedLLM
+
+    made: list[Any] = []
+    closed: list[Any] = []
+
+    def fake_embedded(spec: Any) -> Any:
+        assert spec.kind == "embedded"
+        client = ScriptedLLM(["Final decision: 1"], cycle=True)
+        original = client.close
+
+        def close() -> None:
+            closed.append(client)
+            original()
+
+        client.close = close  # type: ignore[method-assign]
+        made.append(client)
+        return client
+
+    monkeypatch.setattr(dilu.build, "build_llm", fake_embedded)
+    spec = AgentSpec(name="d", kind="dilu", shots=0, llm=EmbeddedLLMSpec(shared=shared))
+    report = evaluate(spec, "lane-4-density-2", [1, 2, 3], env_factory=_tiny)
+    assert [r.decisions for r in report.records] == [3, 3, 3]
+    assert len(made) == clients
+    assert sorted(map(id, closed)) == sorted(map(id, made)), "every client is closed once"
+    plain = AgentSpec(name="d", kind="dilu", shots=0, llm=EmbeddedLLMSpec())
+    assert (spec.info().fingerprint == plain.info().fingerprint) is not shared

@@ -257,6 +257,8 @@ class AgentSpec(_Spec):
             for option in ("prompt_cache_mib", "flash_attn", "lora"):
                 if option in llm and llm[option] is None:
                     del llm[option]
+            if llm.get("shared") is False:
+                del llm["shared"]
             for option, default in (("max_retries", 3), ("choice_mode", "none")):
                 if llm.get("kind") == "openai" and llm.get(option) == default:
                     del llm[option]

@@ -1,8 +1,9 @@
 """Which LLM a driver uses, as data: the embedded model, an OpenAI-compatible server, or a script.
 
 `dilu.build.build_llm` makes the client a spec describes; evaluation configs and the
-command line's LLM options both become these specs. A server's spec is hashable, so an
-`LLMClientPool` can share one client per server among the episodes of a run.
+command line's LLM options both become these specs. Specs are hashable, so an
+`LLMClientPool` can share one client per server (or per shared embedded model) among the
+episodes of a run.
 """
 
 from __future__ import annotations
@@ -36,6 +37,14 @@ class EmbeddedLLMSpec(_Spec):
             client's default (off).
         lora: a GGUF LoRA adapter applied at load (``dilu distill export`` writes
             one; a distilled model's name brings its own).
+        shared: the episodes of an evaluation that run in one process use one client
+            (`dilu.llm.LLMClientPool`): the model is loaded once per process and the
+            prompt cache carries over from one episode to the next, so the examples an
+            earlier episode recalled are not processed again. The client serves one
+            request at a time, so the thread runner's threads then take turns on it;
+            suits the sequential runner and the process runner with one thread per
+            process. The decisions are the same up to floating-point near-ties, and
+            which near-ties flip can depend on the order the episodes ran in.
     """
 
     kind: Literal["embedded"] = "embedded"
@@ -46,6 +55,7 @@ class EmbeddedLLMSpec(_Spec):
     prompt_cache_mib: float | None = Field(None, ge=0)
     flash_attn: bool | None = None
     lora: str | None = None
+    shared: bool = False
 
     def label(self) -> str:
         """The model as reports name it."""
