@@ -146,7 +146,7 @@ def append_line(path: Path, line: str | bytes) -> None:
     if packed:
         data = gzip.compress(data, compresslevel=6, mtime=0)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd = _open_locked(path)
+    fd = _open_locked(path, os.O_RDWR | os.O_CREAT | os.O_APPEND)
     try:
         size = os.fstat(fd).st_size
         keep = _complete_members(os.pread(fd, size, 0)) if packed else _complete_lines(fd, size)
@@ -161,14 +161,14 @@ def append_line(path: Path, line: str | bytes) -> None:
         os.close(fd)  # releases the lock
 
 
-def _open_locked(path: Path) -> int:
-    """Open (creating) ``path`` for appending and lock it.
+def _open_locked(path: Path, flags: int) -> int:
+    """Open ``path`` with ``flags`` and lock it.
 
     The descriptor is the file's current one, even when another process replaced the
     file while this one waited for the lock.
     """
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_APPEND, 0o644)
+        fd = os.open(path, flags, 0o644)
         locked = lock_exclusive(fd)
         try:
             current = os.stat(path).st_ino
@@ -193,9 +193,8 @@ def rewrite_log(path: Path) -> Iterator[tuple[list[str], Path]]:
     Raises:
         FileNotFoundError: there is no log at ``path``.
     """
-    fd = os.open(path, os.O_RDWR)
+    fd = _open_locked(path, os.O_RDWR)
     try:
-        lock_exclusive(fd)
         lines = read_lines(path)
         with atomic_path(path, keep_suffix=True) as tmp:
             yield lines, tmp
