@@ -38,7 +38,7 @@ from dilu._io import (
 )
 from dilu.errors import ConfigError
 from dilu.eval.paired import paired_table
-from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport, summarise
+from dilu.eval.report import EpisodeKey, EpisodeRecord, EvaluationReport
 
 __all__ = [
     "EPISODES_FILE",
@@ -277,13 +277,10 @@ def compact_log(folder: Path) -> tuple[int, int]:
     return size, path.stat().st_size
 
 
-def _summaries(records: Sequence[EpisodeRecord]) -> dict[tuple[str, str], dict[str, Any]]:
-    """The summary of each agent and setting (last record of a key wins, as on loading)."""
-    latest = {r.key: r for r in records}
-    groups: dict[tuple[str, str], list[EpisodeRecord]] = {}
-    for record in latest.values():
-        groups.setdefault((record.agent.name, record.setting), []).append(record)
-    return {group: summarise(rs).model_dump() for group, rs in groups.items()}
+def _summaries(records: Sequence[EpisodeRecord]) -> list[dict[str, Any]]:
+    """Every agent's summary on every setting (the last record of a key wins, as on loading)."""
+    latest = list({r.key: r for r in records}.values())
+    return [summary.model_dump() for summary in EvaluationReport(records=latest).summaries()]
 
 
 def episodes_path(folder: Path) -> Path:
