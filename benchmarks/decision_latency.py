@@ -67,10 +67,11 @@ class TimedEmbedder(Embedder):
 
 
 class RecordingClient(LLMClient):
-    """Passes requests to a client and keeps every completion."""
+    """Passes requests to a client and keeps every request and completion."""
 
     def __init__(self, inner: LLMClient) -> None:
         self.inner = inner
+        self.requests: list[tuple[list[Message], GenerationSettings | None]] = []
         self.completions: list[Completion] = []
 
     @property
@@ -80,6 +81,7 @@ class RecordingClient(LLMClient):
     def complete(
         self, messages: Sequence[Message], settings: GenerationSettings | None = None
     ) -> Completion:
+        self.requests.append((list(messages), settings))
         c = self.inner.complete(messages, settings)
         self.completions.append(c)
         return c

@@ -33,12 +33,13 @@ from typing import Any
 
 import numpy as np
 
+from benchmarks.decision_latency import RecordingClient
 from benchmarks.eval_throughput import SEEDS, SETTING, variants
 from dilu.agent import DriverAgent
 from dilu.build import build_agent
 from dilu.envs.highway import HighwayEnvironment
 from dilu.llm.llama_cpp import LlamaCppClient
-from dilu.types import Completion, GenerationSettings, Message
+from dilu.types import Message
 
 
 def capture(episodes: int, max_steps: int) -> tuple[LlamaCppClient, list[list[Message]]]:
@@ -47,23 +48,17 @@ def capture(episodes: int, max_steps: int) -> tuple[LlamaCppClient, list[list[Me
     assert isinstance(agent, DriverAgent)
     llm = agent.llm
     assert isinstance(llm, LlamaCppClient)
-    prompts: list[list[Message]] = []
-    inner = llm.complete
-
-    def recording(
-        messages: Sequence[Message], settings: GenerationSettings | None = None
-    ) -> Completion:
-        if settings is None or settings.choices is None:
-            prompts.append(list(messages))
-        return inner(messages, settings)
-
-    llm.complete = recording  # type: ignore[method-assign]
+    recorder = RecordingClient(llm)
+    agent.llm = recorder
     env = HighwayEnvironment(SETTING)
     try:
         for seed in SEEDS[:episodes]:
             agent.run_episode(env, seed, max_steps=max_steps)
     finally:
         env.close()
+    prompts = [
+        m for m, settings in recorder.requests if settings is None or settings.choices is None
+    ]
     return llm, prompts
 
 
@@ -143,11 +138,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     client, prompts = capture(args.episodes, args.max_steps)
     llama = client._llama
     print(f"{len(prompts)} prompts captured ({args.episodes} episodes of {SETTING})")
-    rows: dict[int, dict[str, list[float]]] = {d: {} for d in args.drafts}
-    plain: list[list[int]] = []
+    # Per draft length, one (tokens, passes, seconds, same text as the first length) per prompt.
+    runs: dict[int, list[tuple[int, int, float, bool]]] = {d: [] for d in args.drafts}
     for i, messages in enumerate(prompts):
         rendered = client._formatter(client._prepare(messages))  # type: ignore[misc]
         tokens = client.encode_prompt(messages)
+        first: list[int] = []
         for draft in args.drafts:
             llama.reset()
             llama.eval(tokens)
@@ -155,12 +151,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             out, passes = greedy(llama, tokens, client.max_tokens, rendered.stop, draft)
             seconds = time.perf_counter() - started
             if draft == args.drafts[0]:
-                plain.append(out)
-            r = rows[draft]
-            r.setdefault("tokens", []).append(len(out))
-            r.setdefault("passes", []).append(passes)
-            r.setdefault("seconds", []).append(seconds)
-            r.setdefault("same", []).append(float(out == plain[i]))
+                first = out
+            runs[draft].append((len(out), passes, seconds, out == first))
             print(
                 f"prompt {i + 1}/{len(prompts)}, draft {draft}: {len(out)} tokens in "
                 f"{passes} passes, {seconds:.2f} s",
@@ -171,19 +163,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         f"{args.drafts[0]} | same text |"
     )
     print("|---|---|---|---|---|---|---|---|")
-    base = sum(rows[args.drafts[0]]["seconds"])
+    base = sum(run[2] for run in runs[args.drafts[0]])
     for draft in args.drafts:
-        r = rows[draft]
-        made, n_passes, seconds = sum(r["tokens"]), sum(r["passes"]), sum(r["seconds"])
+        made = sum(run[0] for run in runs[draft])
+        n_passes = sum(run[1] for run in runs[draft])
+        seconds = sum(run[2] for run in runs[draft])
+        same = sum(run[3] for run in runs[draft])
         print(
-            f"| {draft} | {made:.0f} | {n_passes:.0f} | {made / max(n_passes, 1):.2f} | "
+            f"| {draft} | {made} | {n_passes} | {made / max(n_passes, 1):.2f} | "
             f"{seconds:.2f} | {made / seconds:.1f} | {base / seconds:.2f} | "
-            f"{sum(r['same']):.0f} / {len(r['same'])} |"
+            f"{same} / {len(runs[draft])} |"
         )
-    print(
-        "median seconds per answer: "
-        + ", ".join(f"draft {d}: {statistics.median(rows[d]['seconds']):.2f}" for d in args.drafts)
+    medians = (
+        f"draft {d}: {statistics.median(run[2] for run in runs[d]):.2f}" for d in args.drafts
     )
+    print("median seconds per answer: " + ", ".join(medians))
     client.close()
     return 0
 
