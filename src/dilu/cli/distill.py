@@ -160,6 +160,21 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     ex.set_defaults(func=_export)
 
+    bl = actions.add_parser(
+        "blend",
+        help="write the weighted sum of LoRA adapters as one adapter (weight-space blend)",
+    )
+    bl.add_argument("out", type=Path, help="the .gguf adapter to write")
+    bl.add_argument("adapters", type=Path, nargs="+", help="GGUF LoRA adapters of one base")
+    bl.add_argument(
+        "--weights",
+        type=float,
+        nargs="+",
+        default=None,
+        help="one weight per adapter (default: equal weights summing to 1)",
+    )
+    bl.set_defaults(func=_blend)
+
 
 def _dataset(args: argparse.Namespace) -> int:
     import functools
@@ -355,4 +370,17 @@ def _export(args: argparse.Namespace) -> int:
     if args.check:
         agreement = check_agreement(args.run, args.out, dataset=args.dataset, limit=args.check)
         print(json.dumps(agreement.model_dump(), indent=2), file=sys.stdout)
+    return 0
+
+
+def _blend(args: argparse.Namespace) -> int:
+    from dilu.distill.blend import blend_adapters
+
+    weights = args.weights or [1.0 / len(args.adapters)] * len(args.adapters)
+    record = blend_adapters(args.adapters, weights, args.out)
+    parts = ", ".join(f"{Path(s.file).name} x {s.weight:g}" for s in record.sources)
+    print(
+        f"wrote {args.out} (rank {record.rank}, {record.bytes / 1e6:.1f} MB, sha256 "
+        f"{record.sha256[:12]}): {parts}"
+    )
     return 0

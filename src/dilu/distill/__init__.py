@@ -5,12 +5,14 @@ chat samples whose prompts are exactly the questions a `DriverAgent` asks;
 `write_dataset` splits them by seed and writes chat-format JSON Lines, and
 `merge_datasets` joins the datasets of several DAgger rounds; `train`
 fine-tunes a packaged GGUF model on them (LoRA, resumable); `export_adapter` turns the
-result into a GGUF LoRA adapter that `LlamaCppClient(lora=...)` applies at load.
+result into a GGUF LoRA adapter that `LlamaCppClient(lora=...)` applies at load, and
+`blend_adapters` writes a weighted sum of such adapters as one.
 docs/distill.md has the measured recipe.
 """
 
 from __future__ import annotations
 
+from dilu.distill.blend import BlendRecord, blend_adapters
 from dilu.distill.dataset import (
     DATASET_FILE,
     SPLIT_FILES,
@@ -27,6 +29,7 @@ from dilu.distill.experts import LookaheadPlanner
 from dilu.distill.train import TrainingConfig, TrainingReport, train
 
 __all__ = [
+    "BlendRecord",
     "DATASET_FILE",
     "SPLIT_FILES",
     "DatasetBuild",
@@ -35,6 +38,7 @@ __all__ = [
     "LookaheadPlanner",
     "TrainingConfig",
     "TrainingReport",
+    "blend_adapters",
     "expert_samples",
     "memory_samples",
     "merge_datasets",
