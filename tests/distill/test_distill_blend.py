@@ -1,4 +1,5 @@
-"""Blends of GGUF LoRA adapters: the written factors give the weighted sum of the deltas."""
+"""Blends of GGUF LoRA adapters (the written factors give the weighted sum of the deltas),
+and scoring an adapter against the expert's decisions."""
 
 import json
 
@@ -13,8 +14,8 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def adapter(tmp_path_factory, tiny_base):
-    """An adapter of the tiny base, exported from two training steps."""
+def trained(tmp_path_factory, tiny_base):
+    """A dataset and an adapter of the tiny base exported from training on it."""
     from dilu.agent import DriverAgent
     from dilu.distill.export import export_adapter
     from dilu.envs.highway import HighwayEnvironment
@@ -53,7 +54,12 @@ def adapter(tmp_path_factory, tiny_base):
     train(root / "ds", root / "run", config)
     out = root / "a.gguf"
     export_adapter(root / "run", out)
-    return out
+    return root / "ds", out
+
+
+@pytest.fixture(scope="module")
+def adapter(trained):
+    return trained[1]
 
 
 def _deltas(path):
@@ -123,3 +129,29 @@ def test_the_blend_command_weighs_equally_by_default(tmp_path, adapter, capsys):
     record = json.loads(out.with_suffix(".json").read_text())
     assert [s["weight"] for s in record["sources"]] == [0.5, 0.5] and record["rank"] == 8
     assert "rank 8" in capsys.readouterr().out
+
+
+def test_scoring_counts_the_answers_that_decide_as_the_expert(trained, tiny_base, capsys):
+    from dilu.cli import main
+    from dilu.distill import score_adapter
+
+    dataset, adapter = trained
+    score = score_adapter(dataset, adapter, base=tiny_base, split="train", limit=3, n_threads=1)
+    assert score.prompts == 3 and score.model == "tiny+a"
+    assert 0 <= score.expert <= score.parsed <= 3
+    assert sum(score.actions.values()) == 3 and sum(score.expert_actions.values()) == 3
+    assert score.actions.get("None", 0) == 3 - score.parsed
+    args = [str(dataset), str(adapter), "--base", str(tiny_base), "--split", "train"]
+    assert main(["distill", "score", *args, "--limit", "3", "--threads", "1", "--json"]) == 0
+    again = json.loads(capsys.readouterr().out)
+    # Greedy answers to the same questions: the same counts.
+    assert {k: again[k] for k in ("prompts", "parsed", "expert", "actions")} == {
+        "prompts": 3,
+        "parsed": score.parsed,
+        "expert": score.expert,
+        "actions": score.actions,
+    }
+    with pytest.raises(ConfigError, match="at least 1"):
+        score_adapter(dataset, adapter, base=tiny_base, split="train", limit=0)
+    with pytest.raises(ConfigError, match="no validation questions"):
+        score_adapter(dataset, adapter, base=tiny_base)

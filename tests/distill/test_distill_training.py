@@ -167,6 +167,9 @@ def test_exported_adapter_loads_in_llama_cpp_and_drives(tmp_path, dataset, tiny_
     record = export_adapter(run, out)
     assert out.is_file() and record.bytes == out.stat().st_size and len(record.sha256) == 64
     assert (tmp_path / "tiny-driver.json").is_file() and record.recipe["config"]["lora_rank"] == 4
+    # The file names its base as dilu does, and holds none of this machine's paths.
+    assert str(tiny_base.parent).encode() not in out.read_bytes()
+    assert b"tiny.gguf" in out.read_bytes()
     llm = LlamaCppClient(tiny_base, lora=out, n_threads=1, max_tokens=8)
     assert llm.model_name == "tiny+tiny-driver"
     agent = DriverAgent(

@@ -175,6 +175,24 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     bl.set_defaults(func=_blend)
 
+    sc = actions.add_parser(
+        "score",
+        help="count how often adapters decide as the expert did on a dataset's held-out questions",
+    )
+    sc.add_argument("dataset", type=Path, help="a dataset folder (its questions are asked)")
+    sc.add_argument(
+        "adapters",
+        nargs="*",
+        help="GGUF LoRA adapters or distilled model names (none: the base model alone)",
+    )
+    sc.add_argument("--base", default="smollm2-135m", help="packaged model name or GGUF path")
+    sc.add_argument("--split", choices=["validation", "train"], default="validation")
+    sc.add_argument("--limit", type=int, default=None, help="ask only the first N questions")
+    sc.add_argument("--max-tokens", type=int, default=48)
+    sc.add_argument("--threads", type=int, default=None)
+    sc.add_argument("--json", action="store_true", help="print one JSON object per adapter")
+    sc.set_defaults(func=_score)
+
 
 def _dataset(args: argparse.Namespace) -> int:
     import functools
@@ -383,4 +401,29 @@ def _blend(args: argparse.Namespace) -> int:
         f"wrote {args.out} (rank {record.rank}, {record.bytes / 1e6:.1f} MB, sha256 "
         f"{record.sha256[:12]}): {parts}"
     )
+    return 0
+
+
+def _score(args: argparse.Namespace) -> int:
+    from dilu.distill.score import score_adapter
+
+    for adapter in args.adapters or [None]:
+        score = score_adapter(
+            args.dataset,
+            adapter,
+            base=args.base,
+            split=args.split,
+            limit=args.limit,
+            max_tokens=args.max_tokens,
+            n_threads=args.threads,
+        )
+        if args.json:
+            print(score.model_dump_json())
+            continue
+        answered = ", ".join(f"{k} {v}" for k, v in sorted(score.actions.items()))
+        print(
+            f"{score.model}: {score.expert} of {score.prompts} {score.split} questions as "
+            f"the expert decided, {score.parsed} parsed, {score.seconds_per_answer:.2f} s "
+            f"each; answered {answered}"
+        )
     return 0

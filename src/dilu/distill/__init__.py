@@ -6,7 +6,8 @@ chat samples whose prompts are exactly the questions a `DriverAgent` asks;
 `merge_datasets` joins the datasets of several DAgger rounds; `train`
 fine-tunes a packaged GGUF model on them (LoRA, resumable); `export_adapter` turns the
 result into a GGUF LoRA adapter that `LlamaCppClient(lora=...)` applies at load, and
-`blend_adapters` writes a weighted sum of such adapters as one.
+`blend_adapters` writes a weighted sum of such adapters as one; `score_adapter` counts
+how often an adapter decides as the expert did on held-out questions.
 docs/distill.md has the measured recipe.
 """
 
@@ -26,9 +27,11 @@ from dilu.distill.dataset import (
     write_dataset,
 )
 from dilu.distill.experts import LookaheadPlanner
+from dilu.distill.score import AdapterScore, score_adapter
 from dilu.distill.train import TrainingConfig, TrainingReport, train
 
 __all__ = [
+    "AdapterScore",
     "BlendRecord",
     "DATASET_FILE",
     "SPLIT_FILES",
@@ -43,6 +46,7 @@ __all__ = [
     "memory_samples",
     "merge_datasets",
     "read_samples",
+    "score_adapter",
     "train",
     "write_dataset",
 ]

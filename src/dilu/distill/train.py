@@ -667,10 +667,17 @@ def _save_result(model: Any, adapter: Path, config: TrainingConfig) -> None:
     """Write the adapter (or the full model) and the base model's config beside it."""
     tmp = adapter.with_name(f".{adapter.name}.tmp-{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
+    # transformers and peft name the base by the folder it was loaded from, which the
+    # model card, config.json and so the GGUF's metadata repeat: name it as dilu does
+    # instead, so no file written holds this machine's paths.
+    public_name = Path(config.base_model).name
     if config.lora_rank:
-        model.save_pretrained(str(tmp))
         base = model.get_base_model()
+        base.config._name_or_path = base.name_or_path = public_name
+        model.peft_config["default"].base_model_name_or_path = public_name
+        model.save_pretrained(str(tmp))
     else:
+        model.config._name_or_path = model.name_or_path = public_name
         model.save_pretrained(str(tmp / "model"))
         base = model
     # The converters read the architecture from config.json; a model loaded from GGUF
