@@ -54,3 +54,39 @@ def tiny_base(tmp_path_factory):
     )
     assert done.returncode == 0, done.stderr[-2000:]
     return out
+
+
+@pytest.fixture(scope="session")
+def teacher_dataset(tmp_path_factory):
+    """``build(seeds, validation, max_steps)``: a dataset folder of the teacher's brief answers."""
+    from dilu.agent import DriverAgent
+    from dilu.distill import expert_samples, write_dataset
+    from dilu.envs.highway import HighwayEnvironment
+    from dilu.prompt import PromptStyle
+    from dilu.teacher import TeacherDriver
+    from dilu.testing import ScriptedLLM
+
+    def build(seeds, validation, max_steps):
+        agent = DriverAgent(
+            ScriptedLLM([]),
+            None,
+            few_shot=0,
+            prompt=PromptStyle(description="brief", risk_facts=True),
+        )
+        with HighwayEnvironment("lane-4-density-2") as env:
+            samples = list(
+                expert_samples(
+                    agent,
+                    TeacherDriver(),
+                    TeacherDriver(reasoning="brief"),
+                    env,
+                    seeds,
+                    source="teacher",
+                    max_steps=max_steps,
+                )
+            )
+        folder = tmp_path_factory.mktemp("ds")
+        write_dataset(folder, samples, validation)
+        return folder
+
+    return build

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from dilu.distill import TrainingConfig, blend_adapters, expert_samples, train, write_dataset
+from dilu.distill import TrainingConfig, blend_adapters, train
 from dilu.errors import ConfigError
 from dilu.types import GenerationSettings, Message
 
@@ -14,32 +14,12 @@ pytestmark = pytest.mark.slow
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory, tiny_base):
+def trained(teacher_dataset, tiny_base, tmp_path_factory):
     """A dataset and an adapter of the tiny base exported from training on it."""
-    from dilu.agent import DriverAgent
     from dilu.distill.export import export_adapter
-    from dilu.envs.highway import HighwayEnvironment
-    from dilu.prompt import PromptStyle
-    from dilu.teacher import TeacherDriver
-    from dilu.testing import ScriptedLLM
 
-    agent = DriverAgent(
-        ScriptedLLM([]), None, few_shot=0, prompt=PromptStyle(description="brief", risk_facts=True)
-    )
-    with HighwayEnvironment("lane-4-density-2") as env:
-        samples = list(
-            expert_samples(
-                agent,
-                TeacherDriver(),
-                TeacherDriver(reasoning="brief"),
-                env,
-                [3200],
-                source="teacher",
-                max_steps=4,
-            )
-        )
+    dataset = teacher_dataset([3200], [], max_steps=4)
     root = tmp_path_factory.mktemp("blend")
-    write_dataset(root / "ds", samples, [])
     config = TrainingConfig(
         base_model=str(tiny_base),
         lora_rank=4,
@@ -51,10 +31,10 @@ def trained(tmp_path_factory, tiny_base):
         threads=1,
         validation_samples=0,
     )
-    train(root / "ds", root / "run", config)
+    train(dataset, root / "run", config)
     out = root / "a.gguf"
     export_adapter(root / "run", out)
-    return root / "ds", out
+    return dataset, out
 
 
 @pytest.fixture(scope="module")

@@ -10,11 +10,9 @@ from pathlib import Path
 import pytest
 
 from dilu.agent import DriverAgent
-from dilu.distill import TrainingConfig, expert_samples, train, write_dataset
+from dilu.distill import TrainingConfig, train
 from dilu.envs.highway import HighwayEnvironment
 from dilu.prompt import PromptStyle
-from dilu.teacher import TeacherDriver
-from dilu.testing import ScriptedLLM
 from dilu.types import DecodeStatus
 
 pytestmark = pytest.mark.slow
@@ -23,25 +21,8 @@ SRC = str(Path(__file__).resolve().parents[2] / "src")
 
 
 @pytest.fixture(scope="module")
-def dataset(tmp_path_factory):
-    agent = DriverAgent(
-        ScriptedLLM([]), None, few_shot=0, prompt=PromptStyle(description="brief", risk_facts=True)
-    )
-    with HighwayEnvironment("lane-4-density-2") as env:
-        samples = list(
-            expert_samples(
-                agent,
-                TeacherDriver(),
-                TeacherDriver(reasoning="brief"),
-                env,
-                [3100, 3101],
-                source="teacher",
-                max_steps=5,
-            )
-        )
-    folder = tmp_path_factory.mktemp("ds")
-    write_dataset(folder, samples, [3101])
-    return folder
+def dataset(teacher_dataset):
+    return teacher_dataset([3100, 3101], [3101], max_steps=5)
 
 
 def _config(base, **kw):
