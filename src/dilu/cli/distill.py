@@ -394,8 +394,7 @@ def _export(args: argparse.Namespace) -> int:
 def _blend(args: argparse.Namespace) -> int:
     from dilu.distill.blend import blend_adapters
 
-    weights = args.weights or [1.0 / len(args.adapters)] * len(args.adapters)
-    record = blend_adapters(args.adapters, weights, args.out)
+    record = blend_adapters(args.adapters, args.weights, args.out)
     parts = ", ".join(f"{Path(s.file).name} x {s.weight:g}" for s in record.sources)
     print(
         f"wrote {args.out} (rank {record.rank}, {record.bytes / 1e6:.1f} MB, sha256 "

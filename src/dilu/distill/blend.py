@@ -21,7 +21,8 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 
-from dilu._io import atomic_path, atomic_write, sha256_file
+from dilu._io import atomic_path, atomic_write_text, sha256_file
+from dilu.distill.export import _read_json
 from dilu.distill.gguf_lora import GgufLora, _gguf, read_gguf_lora
 from dilu.errors import ConfigError
 
@@ -74,15 +75,10 @@ class BlendRecord(BaseModel):
 
 def _base_of(adapters: Sequence[Path]) -> tuple[str | None, str | None]:
     """The base model the sources' records name, refusing sources of different bases."""
-    import json
-
     bases = set()
     for path in adapters:
-        try:
-            record = json.loads(path.with_suffix(".json").read_text(encoding="utf-8"))
-        except (OSError, ValueError):
-            continue
-        if isinstance(record, dict) and record.get("base_sha256"):
+        record = _read_json(path.with_suffix(".json"))
+        if record is not None and record.get("base_sha256"):
             bases.add((record.get("base_model"), record["base_sha256"]))
     if len(bases) > 1:
         names = sorted(str(name) for name, _ in bases)
@@ -115,12 +111,10 @@ def _check_compatible(first: GgufLora, other: GgufLora) -> None:
                 f"{name} is {b.shape[0]}x{a.shape[1]} in {first.path} but "
                 f"{b2.shape[0]}x{a2.shape[1]} in {other.path}: not adapters of one base model"
             )
-    if not math.isfinite(other.alpha):
-        raise ConfigError(f"{other.path} records no adapter.lora.alpha; re-export it")
 
 
 def blend_adapters(
-    adapters: Sequence[str | Path], weights: Sequence[float], out: str | Path
+    adapters: Sequence[str | Path], weights: Sequence[float] | None, out: str | Path
 ) -> BlendRecord:
     """Write the weighted sum of LoRA adapters as one GGUF adapter, with its record.
 
@@ -128,7 +122,8 @@ def blend_adapters(
         adapters: GGUF LoRA adapters of one base model and the same adapted layers
             (``dilu distill export`` writes them); one adapter with a weight scales it.
         weights: one finite weight per adapter; the blend adds ``sum w_i * delta_i`` to
-            the base weights (``0.5, 0.5`` is the midpoint of two adapters).
+            the base weights (``0.5, 0.5`` is the midpoint of two adapters); ``None``
+            gives equal weights summing to 1.
         out: the ``.gguf`` file to write (replaced atomically, never one of the inputs);
             the record goes beside it with the suffix ``.json``.
 
@@ -143,6 +138,8 @@ def blend_adapters(
     out = Path(out)
     if not paths:
         raise ConfigError("blend needs at least one adapter")
+    if weights is None:
+        weights = [1.0 / len(paths)] * len(paths)
     if len(weights) != len(paths):
         raise ConfigError(
             f"{len(paths)} adapters but {len(weights)} weights; give one weight per adapter"
@@ -156,10 +153,16 @@ def blend_adapters(
     loras = [read_gguf_lora(p) for p in paths]
     for other in loras[1:]:
         _check_compatible(loras[0], other)
-    if not math.isfinite(loras[0].alpha):
-        raise ConfigError(f"{loras[0].path} records no adapter.lora.alpha; re-export it")
+    for lora in loras:
+        if not math.isfinite(lora.alpha):
+            raise ConfigError(f"{lora.path} records no adapter.lora.alpha; re-export it")
     base_model, base_sha256 = _base_of(paths)
-    rank = sum(lora.rank for lora in loras)
+    ranks = [lora.rank for lora in loras]
+    rank = sum(ranks)
+    # Each source's B scaled by its weight and its own alpha / r: the blend's scale is 1.
+    scales = [
+        np.float32(w * lora.alpha / r) for lora, w, r in zip(loras, weights, ranks, strict=True)
+    ]
     gguf = _gguf()
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:
@@ -170,10 +173,7 @@ def blend_adapters(
         for name in loras[0].tensors:
             stacked_a = np.concatenate([lora.tensors[name][0] for lora in loras], axis=0)
             stacked_b = np.concatenate(
-                [
-                    lora.tensors[name][1] * np.float32(w * lora.alpha / lora.rank)
-                    for lora, w in zip(loras, weights, strict=True)
-                ],
+                [lora.tensors[name][1] * scale for lora, scale in zip(loras, scales, strict=True)],
                 axis=1,
             )
             writer.add_tensor(f"{name}.lora_a", stacked_a.astype(np.float16))
@@ -192,15 +192,14 @@ def blend_adapters(
                 file=str(p),
                 sha256=sha256_file(p),
                 weight=float(w),
-                rank=lora.rank,
+                rank=r,
                 alpha=lora.alpha,
             )
-            for p, w, lora in zip(paths, weights, loras, strict=True)
+            for p, w, lora, r in zip(paths, weights, loras, ranks, strict=True)
         ],
         base_model=base_model,
         base_sha256=base_sha256,
         created_at=datetime.now(timezone.utc).isoformat(),
     )
-    with atomic_write(out.with_suffix(".json")) as f:
-        f.write(record.model_dump_json(indent=2).encode())
+    atomic_write_text(out.with_suffix(".json"), record.model_dump_json(indent=2))
     return record

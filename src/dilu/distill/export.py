@@ -18,7 +18,7 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict
 
-from dilu._io import atomic_path, atomic_write, sha256_file
+from dilu._io import atomic_path, atomic_write_text, sha256_file
 from dilu.decode import FinalLineDecoder
 from dilu.distill.dataset import DATASET_FILE, read_samples
 from dilu.errors import ConfigError, MissingDependencyError
@@ -175,8 +175,7 @@ def export_adapter(run: Path, out: Path, *, outtype: str = "f16") -> AdapterReco
         converter=f"llama-cpp-python {version('llama-cpp-python')}",
         created_at=datetime.now(timezone.utc).isoformat(),
     )
-    with atomic_write(out.with_suffix(".json")) as f:
-        f.write(record.model_dump_json(indent=2).encode())
+    atomic_write_text(out.with_suffix(".json"), record.model_dump_json(indent=2))
     return record
 
 

@@ -671,15 +671,13 @@ def _save_result(model: Any, adapter: Path, config: TrainingConfig) -> None:
     # model card, config.json and so the GGUF's metadata repeat: name it as dilu does
     # instead, so no file written holds this machine's paths.
     public_name = Path(config.base_model).name
+    base = model.get_base_model() if config.lora_rank else model
+    base.config._name_or_path = base.name_or_path = public_name
     if config.lora_rank:
-        base = model.get_base_model()
-        base.config._name_or_path = base.name_or_path = public_name
         model.peft_config["default"].base_model_name_or_path = public_name
         model.save_pretrained(str(tmp))
     else:
-        model.config._name_or_path = model.name_or_path = public_name
         model.save_pretrained(str(tmp / "model"))
-        base = model
     # The converters read the architecture from config.json; a model loaded from GGUF
     # records no architecture and a quantisation it no longer has.
     config_out = base.config.to_dict()
