@@ -24,7 +24,7 @@ from dilu.eval import (
     evaluate,
     make_runner,
 )
-from dilu.eval.output import EpisodeLog, compact_log
+from dilu.eval.output import EpisodeLog, compact_log, compress_log
 from dilu.policy import ConstantPolicy, Policy
 from dilu.testing import TinyEnvironment
 from dilu.types import Action, Decision, EpisodeOutcome, Scene
@@ -393,6 +393,32 @@ def test_compacting_a_log_rounds_its_scenes_and_keeps_every_record(tmp_path: Pat
         assert after[key] == before[key]
     compact_log(tmp_path)
     assert EpisodeLog(log).load() == after, "compacting again changes nothing"
+
+
+def test_compressing_a_plain_log_keeps_every_record_and_refuses_a_bad_line(
+    tmp_path: Path,
+) -> None:
+    evaluate(IDLE, TINY, SEEDS, env_factory=tiny_env, output=tmp_path)
+    packed, plain = tmp_path / "episodes.jsonl.gz", tmp_path / "episodes.jsonl"
+    records = EpisodeLog(packed).load()
+    lines = read_lines(packed)
+    plain.write_text("\n".join([*lines, lines[0]]) + "\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="already holds"):
+        compress_log(tmp_path)
+    packed.unlink()
+
+    bad = tmp_path / "bad"
+    bad.mkdir()
+    (bad / "episodes.jsonl").write_text(lines[0] + "\nnot a record\n", encoding="utf-8")
+    with pytest.raises(ConfigError, match="line 2, is not an episode record"):
+        compress_log(bad)
+    assert (bad / "episodes.jsonl").is_file() and not (bad / "episodes.jsonl.gz").exists()
+
+    before, after = compress_log(tmp_path)
+    assert not plain.exists() and after == packed.stat().st_size and before > 0
+    assert EpisodeLog(packed).load() == records
+    with pytest.raises(ConfigError, match="no episodes.jsonl to compress"):
+        compress_log(tmp_path)
 
 
 def test_an_append_waiting_for_a_rewrite_lands_in_the_new_log(tmp_path: Path) -> None:

@@ -22,7 +22,7 @@ import logging
 import os
 import platform
 import shutil
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -189,6 +189,15 @@ def _expand_prompts(data: dict[str, Any], table: dict[str, dict[str, str]]) -> N
             decision["prompt"] = [table[i] for i in ids]
 
 
+def _parsed_records(path: Path, lines: Iterable[str]) -> Iterator[EpisodeRecord]:
+    """Each line of the log ``path`` as a record (ConfigError: a line is not one)."""
+    for number, line in enumerate(lines, start=1):
+        try:
+            yield EpisodeRecord.model_validate_json(line)
+        except ValidationError:
+            raise ConfigError(f"{path}, line {number}, is not an episode record") from None
+
+
 def compress_log(folder: Path) -> tuple[int, int]:
     """Rewrite an older folder's plain ``episodes.jsonl`` as ``episodes.jsonl.gz``.
 
@@ -209,11 +218,8 @@ def compress_log(folder: Path) -> tuple[int, int]:
     with atomic_path(packed, keep_suffix=True) as tmp:
         target = EpisodeLog(tmp)
         target.messages_path = folder / MESSAGES_FILE
-        for number, line in enumerate(read_lines(plain), start=1):
-            try:
-                target.append(EpisodeRecord.model_validate_json(line))
-            except ValidationError:
-                raise ConfigError(f"{plain}, line {number}, is not an episode record") from None
+        for record in _parsed_records(plain, read_lines(plain)):
+            target.append(record)
         before = EpisodeLog(plain).load()
         after = EpisodeLog(tmp)
         after.messages_path = target.messages_path
@@ -261,11 +267,7 @@ def compact_log(folder: Path) -> tuple[int, int]:
         target = EpisodeLog(tmp)
         target.messages_path = folder / MESSAGES_FILE
         originals, expected = [], []
-        for number, line in enumerate(lines, start=1):
-            try:
-                record = EpisodeRecord.model_validate_json(line)
-            except ValidationError:
-                raise ConfigError(f"{path}, line {number}, is not an episode record") from None
+        for record in _parsed_records(path, lines):
             originals.append(record)
             expected.append(record.compacted())
             target.append(expected[-1])
