@@ -9,6 +9,7 @@ from dilu.config import PROTOCOL_SEEDS
 from dilu.decode import FinalLineDecoder
 from dilu.distill import (
     expert_samples,
+    last_decisions_before_crash,
     memory_samples,
     merge_datasets,
     read_samples,
@@ -138,6 +139,24 @@ def test_bad_input_is_refused(tmp_path, samples):
         read_samples(tmp_path / "bad", "train")
     with pytest.raises(ConfigError, match="no validation split"):
         read_samples(tmp_path / "bad", "validation")
+
+
+def test_the_decisions_before_a_crash_are_those_of_episodes_that_ended_early(samples):
+    # Two whole episodes of 4 decisions; cut the second after its decision 2, as a crash
+    # there would, and give it a twin on another setting that is its setting's longest.
+    whole = [s for s in samples if s.seed == 3000]
+    crashed = [s for s in samples if s.seed == 3001 and s.step is not None and s.step <= 2]
+    other = [s.model_copy(update={"setting": "lane-5-density-3"}) for s in crashed]
+    memory = samples[0].model_copy(update={"seed": None, "step": None, "source": "memory"})
+    pool = [*whole, *crashed, *other, memory]
+    chosen = last_decisions_before_crash(pool, 2)
+    assert sorted((pool[i].seed, pool[i].step, pool[i].setting) for i in chosen) == [
+        (3001, 1, "lane-4-density-2"),
+        (3001, 2, "lane-4-density-2"),
+    ]
+    assert {pool[i].step for i in last_decisions_before_crash(pool, 10)} == {0, 1, 2}
+    assert last_decisions_before_crash(pool, 0) == set()
+    assert last_decisions_before_crash(whole, 2) == set()
 
 
 def test_a_student_can_drive_while_the_expert_labels_dagger():

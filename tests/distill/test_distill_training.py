@@ -130,6 +130,40 @@ def test_oversampled_actions_weigh_once_per_repeat(tmp_path, dataset, tiny_base)
         _oversample(["LANE_LEFT"])
 
 
+def test_the_decisions_before_a_crash_weigh_once_per_repeat(tmp_path, dataset, tiny_base):
+    from dilu.distill import last_decisions_before_crash, read_samples, write_dataset
+    from dilu.types import Message
+
+    # The train episode (5 decisions) and a twin cut after its decision 2, as if it crashed.
+    whole = read_samples(dataset, "train")
+    cut = [
+        s.model_copy(
+            update={
+                "seed": 3102,
+                "messages": [
+                    *s.messages[:-1],
+                    Message(role="user", content=s.messages[-1].content + " "),
+                ],
+            }
+        )
+        for s in whole
+        if s.step is not None and s.step <= 2
+    ]
+    folder = tmp_path / "crashed"
+    write_dataset(folder, [*whole, *cut], [])
+    samples = read_samples(folder, "train")
+    deciding = last_decisions_before_crash(samples, 2)
+    assert sorted((samples[i].seed, samples[i].step) for i in deciding) == [(3102, 1), (3102, 2)]
+    config = _config(tiny_base, crash_window=2, crash_repeats=4, epochs=0.5)
+    report = train(folder, tmp_path / "run", config, stop_after=1)
+    assert report.samples == len(samples) + 3 * 2
+    # Without the option the digest is that of runs recorded before it existed.
+    assert _config(tiny_base).recipe_digest() == _config(tiny_base, crash_repeats=5).recipe_digest()
+    assert config.recipe_digest() != _config(tiny_base, epochs=0.5).recipe_digest()
+    with pytest.raises(ValueError, match="crash_repeats"):
+        _config(tiny_base, crash_window=2, crash_repeats=0)
+
+
 def test_another_recipe_in_the_same_folder_is_refused(tmp_path, dataset, tiny_base):
     from dilu.errors import ConfigError
 

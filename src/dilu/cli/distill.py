@@ -129,6 +129,20 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="ACTION=K",
         help="repeat the samples of this action K times (repeatable), e.g. LANE_LEFT=3",
     )
+    tr.add_argument(
+        "--crash-window",
+        type=int,
+        default=0,
+        metavar="K",
+        help="also repeat the samples of each crashed episode's last K decisions (default 0)",
+    )
+    tr.add_argument(
+        "--crash-repeats",
+        type=int,
+        default=3,
+        metavar="R",
+        help="how many times those samples count (default 3)",
+    )
     tr.add_argument("--max-length", type=int, default=1024)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=None)
@@ -347,6 +361,8 @@ def _train(args: argparse.Namespace) -> int:
             micro_batch=min(args.micro_batch, args.batch),
             max_samples=args.max_samples,
             oversample=oversample,
+            crash_window=args.crash_window,
+            crash_repeats=args.crash_repeats,
             max_length=args.max_length,
             seed=args.seed,
             threads=args.threads,

@@ -43,6 +43,7 @@ __all__ = [
     "Split",
     "dataset_digest",
     "expert_samples",
+    "last_decisions_before_crash",
     "memory_samples",
     "merge_datasets",
     "read_samples",
@@ -270,6 +271,36 @@ def expert_samples(
         yield from episode
         if progress is not None:
             progress(done + 1, len(seeds))
+
+
+def last_decisions_before_crash(samples: Sequence[DistillSample], window: int) -> set[int]:
+    """The indices of the samples among each early-ended episode's last ``window`` decisions.
+
+    A dataset keeps no outcome, but it keeps each sample's episode (source, setting and
+    seed) and decision index, and `expert_samples` drives every episode to its limit
+    unless the car crashes (highway-env ends an episode early only then). So one whose last
+    decision comes before the longest episode of its setting in ``samples`` crashed
+    after that decision, and these are the scenes that led to it. A setting whose every
+    episode crashed has no longer one to measure against; its longest is taken as whole.
+    Samples without a seed or step (memory samples) are never among them.
+    """
+    if window < 1:
+        return set()
+    episodes: dict[tuple[str, str | None, int], list[int]] = {}
+    for index, sample in enumerate(samples):
+        if sample.seed is not None and sample.step is not None:
+            key = (sample.source, sample.setting, sample.seed)
+            episodes.setdefault(key, []).append(index)
+    length = {key: 1 + max(samples[i].step or 0 for i in idx) for key, idx in episodes.items()}
+    horizon: dict[str | None, int] = {}
+    for (_, setting, _), n in length.items():
+        horizon[setting] = max(horizon.get(setting, 0), n)
+    chosen: set[int] = set()
+    for key, indices in episodes.items():
+        if length[key] < horizon[key[1]]:
+            first = length[key] - window
+            chosen.update(i for i in indices if (samples[i].step or 0) >= first)
+    return chosen
 
 
 def _explore_state(state: object) -> tuple[object, ...]:

@@ -42,7 +42,13 @@ from pydantic import (
 )
 
 from dilu._io import append_line, atomic_write, fsync_dir, read_lines
-from dilu.distill.dataset import SPLIT_FILES, DistillSample, dataset_digest, read_samples
+from dilu.distill.dataset import (
+    SPLIT_FILES,
+    DistillSample,
+    dataset_digest,
+    last_decisions_before_crash,
+    read_samples,
+)
 from dilu.errors import ConfigError, MissingDependencyError
 from dilu.types import Action
 
@@ -94,6 +100,11 @@ class TrainingConfig(BaseModel):
         oversample: repeat the train samples of these actions this many times each
             (``{"LANE_LEFT": 3, "LANE_RIGHT": 3}``), so a rare decision weighs more; the
             repeats count towards the steps of an epoch. Empty: every sample once.
+        crash_window: also repeat the train samples among the last this many decisions of
+            every episode that ended in a crash (`last_decisions_before_crash`): the
+            scenes that decided it. 0 (default): none.
+        crash_repeats: how many times each of those samples counts (times its action's
+            ``oversample``).
         max_length: drop samples longer than this many tokens.
         warmup_steps: linear warm-up steps before the cosine decay.
         seed: seeds the data order, LoRA's initialisation and dropout.
@@ -120,6 +131,8 @@ class TrainingConfig(BaseModel):
     micro_batch: int = Field(8, ge=1, le=4096)
     max_samples: int | None = Field(None, ge=1)
     oversample: dict[str, int] = Field(default_factory=dict)
+    crash_window: int = Field(0, ge=0, le=100)
+    crash_repeats: int = Field(3, ge=1, le=100)
     max_length: int = Field(1024, ge=16)
     warmup_steps: int = Field(10, ge=0)
     seed: int = 0
@@ -152,8 +165,11 @@ class TrainingConfig(BaseModel):
     def recipe_digest(self) -> str:
         """A digest of every option that changes the result (threads and device do not)."""
         data = self.model_dump(exclude={"threads", "device", "checkpoint_every"})
+        # Runs recorded before these options existed keep their digest.
         if not self.oversample:
-            del data["oversample"]  # runs recorded before the option keep their digest
+            del data["oversample"]
+        if not self.crash_window:
+            del data["crash_window"], data["crash_repeats"]
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -302,7 +318,22 @@ def train(
     random.Random(config.seed).shuffle(order)
     if config.max_samples is not None:
         order = order[: config.max_samples]
-    order = [i for i in order for _ in range(config.oversample.get(samples[i].action.name, 1))]
+    deciding = last_decisions_before_crash(samples, config.crash_window)
+    if config.crash_window:
+        logger.info(
+            "%d train samples lie among the last %d decisions before a crash; each counts %d times",
+            len(deciding),
+            config.crash_window,
+            config.crash_repeats,
+        )
+    order = [
+        i
+        for i in order
+        for _ in range(
+            config.oversample.get(samples[i].action.name, 1)
+            * (config.crash_repeats if i in deciding else 1)
+        )
+    ]
     client = LlamaCppClient(base_path, n_ctx=max(config.max_length, 512), n_threads=1)
     try:
         encoded, skipped = tokenize_samples(client, [samples[i] for i in order], config.max_length)
