@@ -282,7 +282,9 @@ def last_decisions_before_crash(samples: Sequence[DistillSample], window: int) -
     decision comes before the longest episode of its setting in ``samples`` crashed
     after that decision, and these are the scenes that led to it. A setting whose every
     episode crashed has no longer one to measure against; its longest is taken as whole.
-    Samples without a seed or step (memory samples) are never among them.
+    Merged builds that drove one setting to different limits (``max_steps``) make the
+    shorter-limit episodes look crashed; merge builds of one limit. Samples without a
+    seed or step (memory samples) are never among them.
     """
     if window < 1:
         return set()
