@@ -288,20 +288,19 @@ def last_decisions_before_crash(samples: Sequence[DistillSample], window: int) -
     """
     if window < 1:
         return set()
-    episodes: dict[tuple[str, str | None, int], list[int]] = {}
+    episodes: dict[tuple[str, str | None, int], list[tuple[int, int]]] = {}
     for index, sample in enumerate(samples):
         if sample.seed is not None and sample.step is not None:
             key = (sample.source, sample.setting, sample.seed)
-            episodes.setdefault(key, []).append(index)
-    length = {key: 1 + max(samples[i].step or 0 for i in idx) for key, idx in episodes.items()}
+            episodes.setdefault(key, []).append((index, sample.step))
+    length = {key: 1 + max(step for _, step in steps) for key, steps in episodes.items()}
     horizon: dict[str | None, int] = {}
     for (_, setting, _), n in length.items():
         horizon[setting] = max(horizon.get(setting, 0), n)
     chosen: set[int] = set()
-    for key, indices in episodes.items():
+    for key, steps in episodes.items():
         if length[key] < horizon[key[1]]:
-            first = length[key] - window
-            chosen.update(i for i in indices if (samples[i].step or 0) >= first)
+            chosen.update(i for i, step in steps if step >= length[key] - window)
     return chosen
 
 
