@@ -90,6 +90,15 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=0.1,
         help="chance per decision that the car takes a random action (default 0.1)",
     )
+    ds.add_argument(
+        "--contrast",
+        type=float,
+        default=0.0,
+        metavar="P",
+        help="chance per scene of also writing its contrast: the scene with one vehicle of "
+        "a lane-change target moved just far enough that the teacher decides otherwise "
+        "(default 0: none; teacher expert only)",
+    )
     ds.add_argument("--max-steps", type=int, default=None)
     ds.add_argument(
         "--base", default="smollm2-135m", help="the student model the questions are for"
@@ -236,6 +245,13 @@ def _dataset(args: argparse.Namespace) -> int:
         raise ConfigError(f"--explore must be a probability below 1, got {args.explore}")
     if args.few_shot < 0:
         raise ConfigError(f"--few-shot must be >= 0, got {args.few_shot}")
+    if not 0 <= args.contrast <= 1:
+        raise ConfigError(f"--contrast must be a probability from 0 to 1, got {args.contrast}")
+    if args.contrast and args.expert != "teacher":
+        raise ConfigError(
+            "--contrast needs --expert teacher: a contrast scene is a changed scene the "
+            "simulator never held, so the look-ahead planner cannot judge it"
+        )
     memories = [FaissMemoryStore.open(m) for m in args.memory]
     recall = memories[0] if memories and args.few_shot else None
     style = PromptStyle(description=args.description, risk_facts=args.description == "brief")
@@ -257,6 +273,8 @@ def _dataset(args: argparse.Namespace) -> int:
         "base": args.base,
         "student_lora": args.student_lora,
     }
+    if args.contrast:  # only when used: older recipes, and their resumes, stay as they were
+        recipe["contrast"] = args.contrast
     # Claimed before any model loads: a finished dataset or someone's files are refused,
     # an unfinished build of the same options is resumed.
     build = DatasetBuild.open(args.out, recipe, episodes)
@@ -313,6 +331,7 @@ def _dataset(args: argparse.Namespace) -> int:
                         skip=len(done),
                         explore_state=done[-1].explore_state if done else None,
                         on_episode=functools.partial(build.record, setting),
+                        contrast=args.contrast,
                     )
 
     report = write_dataset(args.out, samples(), held, recipe=recipe)

@@ -70,7 +70,8 @@ class DistillSample(BaseModel):
         answer: the assistant's reply: brief reasoning ending in the decision line.
         action: the decision the answer ends in.
         available: the actions the question offers.
-        source: ``teacher``, ``lookahead`` (an expert's rollout) or ``memory``.
+        source: ``teacher``, ``lookahead`` (an expert's rollout; ``-dagger`` when a student
+            drove, ``-contrast`` for a contrast scene) or ``memory-<kind>``.
         seed: the episode seed the scene comes from (``None`` when unknown).
         step: the decision index within that episode.
         setting: the environment setting.
@@ -194,6 +195,7 @@ def expert_samples(
     skip: int = 0,
     explore_state: object | None = None,
     on_episode: EpisodeCallback | None = None,
+    contrast: float = 0.0,
 ) -> Iterator[DistillSample]:
     """Samples from episodes of ``env``: the agent's prompt, the expert's answer.
 
@@ -204,7 +206,11 @@ def expert_samples(
     each labelled with what the expert would do there, which is what a student
     trained on the expert's scenes alone never sees. With ``explore`` > 0 the car
     sometimes takes a random available action instead (the sample still teaches the
-    expert's), so the data also covers the scenes after a mistake.
+    expert's), so the data also covers the scenes after a mistake. With ``contrast`` > 0
+    a scene sometimes also gives its contrast (`dilu.distill.contrast.contrast_scene`):
+    the same scene with one vehicle of a lane-change target moved just far enough that
+    the expert decides otherwise, as a sample of source ``<source>-contrast`` with no
+    decision index (no car drove through it).
 
     Args:
         agent: the agent whose questions the samples ask (descriptor, prompt, memory).
@@ -224,9 +230,22 @@ def expert_samples(
             (what ``on_episode`` was given for the last of them).
         on_episode: called after each episode, before its samples are yielded, with the
             seed, the episode's samples and the exploration generator's state (JSON-able).
+        contrast: the chance per scene of also writing its contrast; the draw depends
+            on the setting, seed and decision index alone, so a resumed build draws the
+            same. The expert must decide from the scene alone (not `LookaheadPlanner`).
     """
+    from dilu.distill.contrast import contrast_scene
+    from dilu.distill.experts import LookaheadPlanner
+
     if not 0.0 <= explore < 1.0:
         raise ConfigError(f"explore must be a probability below 1, got {explore}")
+    if not 0.0 <= contrast <= 1.0:
+        raise ConfigError(f"contrast must be a probability, got {contrast}")
+    if contrast and isinstance(expert, LookaheadPlanner):
+        raise ConfigError(
+            "contrast scenes are changed scenes the simulator never held, so the look-ahead "
+            "planner cannot judge them; use the teacher as the expert, or no contrast"
+        )
     seeds = check_seeds(seeds, "expert")
     if not 0 <= skip <= len(seeds):
         raise ConfigError(f"skip must be between 0 and {len(seeds)} seeds, got {skip}")
@@ -257,6 +276,21 @@ def expert_samples(
                     setting=env.setting_name,
                 )
             )
+            draw = random.Random(f"contrast:{env.setting_name}:{seed}:{step}").random()
+            pair = contrast_scene(scene, expert, action=action) if draw < contrast else None
+            if pair is not None:
+                moved, other = pair
+                episode.append(
+                    DistillSample(
+                        messages=agent.prompt(moved),
+                        answer=explainer.explain(moved, other),
+                        action=other,
+                        available=sorted(moved.available_actions),
+                        source=f"{source}-contrast",
+                        seed=seed,
+                        setting=env.setting_name,
+                    )
+                )
             taken = action if driver is None else driver.decide(scene).action
             if explore and rng.random() < explore:
                 taken = rng.choice(sorted(scene.available_actions))
