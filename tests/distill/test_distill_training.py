@@ -164,6 +164,45 @@ def test_the_decisions_before_a_crash_weigh_once_per_repeat(tmp_path, dataset, t
         _config(tiny_base, crash_window=2, crash_repeats=0)
 
 
+def test_a_source_weighs_once_per_repeat_and_an_unknown_one_is_refused(
+    tmp_path, dataset, tiny_base
+):
+    from dilu.distill import read_samples, write_dataset
+    from dilu.errors import ConfigError
+    from dilu.types import Message
+
+    whole = read_samples(dataset, "train")
+    pairs = [
+        s.model_copy(
+            update={
+                "source": "teacher-contrast",
+                "step": None,
+                "messages": [*s.messages[:-1], Message(role="user", content="moved " + str(i))],
+            }
+        )
+        for i, s in enumerate(whole[:2])
+    ]
+    folder = tmp_path / "contrasted"
+    write_dataset(folder, [*whole, *pairs], [])
+    config = _config(tiny_base, source_repeats={"teacher-contrast": 3}, epochs=0.5)
+    report = train(folder, tmp_path / "run", config, stop_after=1)
+    assert report.samples == len(whole) + 2 * 3
+    assert (
+        _config(tiny_base).recipe_digest() == _config(tiny_base, source_repeats={}).recipe_digest()
+    )
+    with pytest.raises(ConfigError, match="no train sample"):
+        train(folder, tmp_path / "other", _config(tiny_base, source_repeats={"memory-x": 2}))
+    assert not (tmp_path / "other").exists()  # refused before the folder is claimed
+    with pytest.raises(ValueError, match="1 to 100 repeats"):
+        _config(tiny_base, source_repeats={"teacher-contrast": 0})
+    from dilu.cli.distill import _repeats
+
+    parsed = _repeats(["teacher-contrast = 3"], "--repeat-source", "SOURCE=K", "a=3")
+    assert parsed == {"teacher-contrast": 3}
+    with pytest.raises(ConfigError, match="--repeat-source takes SOURCE=K"):
+        _repeats(["teacher-contrast"], "--repeat-source", "SOURCE=K", "a=3")
+
+
 def test_another_recipe_in_the_same_folder_is_refused(tmp_path, dataset, tiny_base):
     from dilu.errors import ConfigError
 

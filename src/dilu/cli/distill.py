@@ -152,6 +152,14 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         metavar="R",
         help="how many times those samples count (default 3)",
     )
+    tr.add_argument(
+        "--repeat-source",
+        action="append",
+        default=[],
+        metavar="SOURCE=K",
+        help="repeat the samples of this source K times (repeatable), e.g. "
+        "teacher-dagger-contrast=3 (the sources are in the dataset's dataset.json)",
+    )
     tr.add_argument("--max-length", type=int, default=1024)
     tr.add_argument("--seed", type=int, default=0)
     tr.add_argument("--threads", type=int, default=None)
@@ -355,12 +363,17 @@ def _merge(args: argparse.Namespace) -> int:
 
 
 def _oversample(items: list[str]) -> dict[str, int]:
+    found = _repeats(items, "--oversample", "ACTION=K", "LANE_LEFT=3")
+    return {name.upper(): times for name, times in found.items()}
+
+
+def _repeats(items: list[str], flag: str, form: str, example: str) -> dict[str, int]:
     out: dict[str, int] = {}
     for item in items:
         name, sep, times = item.partition("=")
         if not sep or not times.strip().isdigit():
-            raise ConfigError(f"--oversample takes ACTION=K (e.g. LANE_LEFT=3), got {item!r}")
-        out[name.strip().upper()] = int(times)
+            raise ConfigError(f"{flag} takes {form} (e.g. {example}), got {item!r}")
+        out[name.strip()] = int(times)
     return out
 
 
@@ -369,6 +382,9 @@ def _train(args: argparse.Namespace) -> int:
     from dilu.progress import Progress
 
     oversample = _oversample(args.oversample)
+    source_repeats = _repeats(
+        args.repeat_source, "--repeat-source", "SOURCE=K", "teacher-dagger-contrast=3"
+    )
     try:
         config = TrainingConfig(
             base_model=args.base,
@@ -382,6 +398,7 @@ def _train(args: argparse.Namespace) -> int:
             oversample=oversample,
             crash_window=args.crash_window,
             crash_repeats=args.crash_repeats,
+            source_repeats=source_repeats,
             max_length=args.max_length,
             seed=args.seed,
             threads=args.threads,

@@ -105,6 +105,9 @@ class TrainingConfig(BaseModel):
             scenes that decided it. 0 (default): none.
         crash_repeats: how many times each of those samples counts (times its action's
             ``oversample``).
+        source_repeats: repeat the train samples of these sources this many times each
+            (``{"teacher-dagger-contrast": 3}``: the contrast scenes of a DAgger build),
+            times the other repeats. Empty: every source once.
         max_length: drop samples longer than this many tokens.
         warmup_steps: linear warm-up steps before the cosine decay.
         seed: seeds the data order, LoRA's initialisation and dropout.
@@ -133,6 +136,7 @@ class TrainingConfig(BaseModel):
     oversample: dict[str, int] = Field(default_factory=dict)
     crash_window: int = Field(0, ge=0, le=100)
     crash_repeats: int = Field(3, ge=1, le=100)
+    source_repeats: dict[str, int] = Field(default_factory=dict)
     max_length: int = Field(1024, ge=16)
     warmup_steps: int = Field(10, ge=0)
     seed: int = 0
@@ -154,6 +158,16 @@ class TrainingConfig(BaseModel):
                 raise ValueError(f"oversample {name} must be 1 to 100 repeats, got {times}")
         return dict(sorted(value.items()))
 
+    @field_validator("source_repeats")
+    @classmethod
+    def _repeat_counts(cls, value: dict[str, int]) -> dict[str, int]:
+        for name, times in value.items():
+            if not name.strip():
+                raise ValueError("source_repeats names an empty source")
+            if not 1 <= times <= 100:
+                raise ValueError(f"source_repeats {name} must be 1 to 100 repeats, got {times}")
+        return dict(sorted(value.items()))
+
     @model_validator(mode="after")
     def _micro_fits(self) -> TrainingConfig:
         if self.micro_batch > self.batch_size:
@@ -170,6 +184,8 @@ class TrainingConfig(BaseModel):
             del data["oversample"]
         if not self.crash_window:
             del data["crash_window"], data["crash_repeats"]
+        if not self.source_repeats:
+            del data["source_repeats"]
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -311,9 +327,16 @@ def train(
     }
     if config.init_adapter is not None:
         recipe["init_adapter_sha256"] = _init_digest(config.init_adapter)
+    samples = read_samples(dataset, "train")
+    missing = sorted(set(config.source_repeats) - {s.source for s in samples})
+    if missing:
+        sources = sorted({s.source for s in samples})
+        raise ConfigError(
+            f"source_repeats names {missing}, which no train sample of {dataset} has; "
+            f"its sources are {sources}"
+        )
     _claim(out_dir, recipe)
 
-    samples = read_samples(dataset, "train")
     order = list(range(len(samples)))
     random.Random(config.seed).shuffle(order)
     if config.max_samples is not None:
@@ -332,6 +355,7 @@ def train(
         for _ in range(
             config.oversample.get(samples[i].action.name, 1)
             * (config.crash_repeats if i in deciding else 1)
+            * config.source_repeats.get(samples[i].source, 1)
         )
     ]
     client = LlamaCppClient(base_path, n_ctx=max(config.max_length, 512), n_threads=1)
