@@ -253,6 +253,21 @@ def expert_samples(
     if explore_state is not None:
         rng.setstate(_explore_state(explore_state))
     limit = max_steps if max_steps is not None else env.max_decisions
+
+    def labelled(
+        scene: Scene, action: Action, source: str, seed: int, step: int | None
+    ) -> DistillSample:
+        return DistillSample(
+            messages=agent.prompt(scene),
+            answer=explainer.explain(scene, action),
+            action=action,
+            available=sorted(scene.available_actions),
+            source=source,
+            seed=seed,
+            step=step,
+            setting=env.setting_name,
+        )
+
     for done, seed in enumerate(seeds[skip:], skip):
         scene: Scene = env.reset(seed)
         agent.reset()
@@ -263,34 +278,13 @@ def expert_samples(
         step = 0
         while limit is None or step < limit:
             action = expert.decide(scene).action
-            messages = agent.prompt(scene)
-            episode.append(
-                DistillSample(
-                    messages=messages,
-                    answer=explainer.explain(scene, action),
-                    action=action,
-                    available=sorted(scene.available_actions),
-                    source=source,
-                    seed=seed,
-                    step=step,
-                    setting=env.setting_name,
-                )
-            )
-            draw = random.Random(f"contrast:{env.setting_name}:{seed}:{step}").random()
-            pair = contrast_scene(scene, expert, action=action) if draw < contrast else None
+            episode.append(labelled(scene, action, source, seed, step))
+            pair = None
+            key = f"contrast:{env.setting_name}:{seed}:{step}"
+            if contrast and random.Random(key).random() < contrast:
+                pair = contrast_scene(scene, expert, action=action)
             if pair is not None:
-                moved, other = pair
-                episode.append(
-                    DistillSample(
-                        messages=agent.prompt(moved),
-                        answer=explainer.explain(moved, other),
-                        action=other,
-                        available=sorted(moved.available_actions),
-                        source=f"{source}-contrast",
-                        seed=seed,
-                        setting=env.setting_name,
-                    )
-                )
+                episode.append(labelled(*pair, f"{source}-contrast", seed, None))
             taken = action if driver is None else driver.decide(scene).action
             if explore and rng.random() < explore:
                 taken = rng.choice(sorted(scene.available_actions))
