@@ -206,7 +206,8 @@ class TrainingReport(BaseModel):
     Attributes:
         out_dir: the run folder.
         adapter_dir: where the result is.
-        base_model: the base GGUF file trained on.
+        base_model: the base trained on: a packaged model's name and file, such as
+            ``smollm2-135m (SmolLM2-135M-Instruct.Q4_1.gguf)``, or the GGUF path given.
         steps: optimizer steps taken.
         samples: train samples used (after ``max_samples`` and ``max_length``; an
             oversampled sample counts once per repeat).
@@ -268,6 +269,13 @@ def tokenize_samples(
             continue
         out.append(_Encoded(prompt + answer, len(prompt)))
     return out, skipped
+
+
+def _portable_base(name: str, path: Path) -> str:
+    """A report's name for the base: a packaged model's name and file, not its install path."""
+    from dilu.llm.models import PACKAGED_MODELS
+
+    return f"{name} ({path.name})" if name in PACKAGED_MODELS else str(path)
 
 
 def load_base_model(path: Path, torch: Any, dtype: Any) -> Any:
@@ -441,7 +449,7 @@ def train(
     report = TrainingReport(
         out_dir=str(out_dir),
         adapter_dir=str(adapter),
-        base_model=str(base_path),
+        base_model=_portable_base(config.base_model, base_path),
         steps=step,
         samples=len(encoded),
         skipped_too_long=skipped,
