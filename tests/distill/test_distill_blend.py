@@ -131,6 +131,10 @@ def test_scoring_counts_the_answers_that_decide_as_the_expert(trained, tiny_base
         "expert": score.expert,
         "actions": score.actions,
     }
+    # As the eval configs' students are asked: flash attention on (near-ties may differ).
+    assert main(["distill", "score", *args, "--limit", "2", "--flash-attn", "--json"]) == 0
+    flash = json.loads(capsys.readouterr().out)
+    assert flash["prompts"] == 2 and sum(flash["actions"].values()) == 2
     with pytest.raises(ConfigError, match="at least 1"):
         score_adapter(dataset, adapter, base=tiny_base, split="train", limit=0)
     with pytest.raises(ConfigError, match="no validation questions"):

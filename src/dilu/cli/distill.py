@@ -221,6 +221,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     sc.add_argument("--limit", type=int, default=None, help="ask only the first N questions")
     sc.add_argument("--max-tokens", type=int, default=48)
     sc.add_argument("--threads", type=int, default=None)
+    sc.add_argument(
+        "--flash-attn",
+        action=argparse.BooleanOptionalAction,
+        default=False,
+        help="llama.cpp's flash attention, as the eval configs' students drive (default: off, "
+        "as the scores in docs/distill.md were measured)",
+    )
     sc.add_argument("--json", action="store_true", help="print one JSON object per adapter")
     sc.set_defaults(func=_score)
 
@@ -467,6 +474,7 @@ def _score(args: argparse.Namespace) -> int:
             limit=args.limit,
             max_tokens=args.max_tokens,
             n_threads=args.threads,
+            flash_attn=args.flash_attn,
         )
         if args.json:
             print(score.model_dump_json())

@@ -57,6 +57,7 @@ def score_adapter(
     limit: int | None = None,
     max_tokens: int = 48,
     n_threads: int | None = None,
+    flash_attn: bool = False,
 ) -> AdapterScore:
     """Ask ``base`` with the adapter ``lora`` a dataset split's questions and count agreement.
 
@@ -70,6 +71,8 @@ def score_adapter(
         limit: ask only the first ``limit`` questions.
         max_tokens: the most tokens per answer (the students answer in about 31).
         n_threads: llama.cpp threads (default: all cores).
+        flash_attn: llama.cpp's flash attention, as the students' eval agents ask (default:
+            off, as the recorded scores were made; the decisions agree up to near-ties).
 
     Raises:
         ConfigError: the dataset or split is missing, or ``limit`` is below 1.
@@ -87,9 +90,13 @@ def score_adapter(
             "dataset built with --validation-seeds"
         )
     if isinstance(lora, str) and lora in DISTILLED_MODELS:
-        client = LlamaCppClient(lora, n_threads=n_threads, max_tokens=max_tokens)
+        client = LlamaCppClient(
+            lora, n_threads=n_threads, max_tokens=max_tokens, flash_attn=flash_attn
+        )
     else:
-        client = LlamaCppClient(base, lora=lora, n_threads=n_threads, max_tokens=max_tokens)
+        client = LlamaCppClient(
+            base, lora=lora, n_threads=n_threads, max_tokens=max_tokens, flash_attn=flash_attn
+        )
     decoder = FinalLineDecoder()
     settings = GenerationSettings(max_tokens=max_tokens, temperature=0.0)
     actions: dict[str, int] = {}
