@@ -10,7 +10,7 @@ ARGS ?=
 # round-4 adapter dilu ships, asked the brief 0-shot question it was trained on. It completes
 # more protocol episodes than rounds 1 and 2 and than `dilu drive`'s own defaults (Gemma 3
 # 270M, 3 shots) with a tenth of the prompt; `make drive DRIVER=` drives with those defaults.
-DRIVER ?= --model-path smollm2-135m-driver-r4 --description brief --few-shot 0
+DRIVER ?= --model-path smollm2-135m-driver-r9 --description brief --few-shot 0
 
 drive:
 	@scripts/bootstrap run

@@ -11,7 +11,12 @@ from dilu.llm.models import DISTILLED_MODELS, PACKAGED_MODELS, resolve_model_fil
 from dilu.prompt import PromptStyle
 from dilu.types import DecodeStatus
 
-NAMES = ["smollm2-135m-driver", "smollm2-135m-driver-r2", "smollm2-135m-driver-r4"]
+NAMES = [
+    "smollm2-135m-driver",
+    "smollm2-135m-driver-r2",
+    "smollm2-135m-driver-r4",
+    "smollm2-135m-driver-r9",
+]
 
 
 @pytest.mark.parametrize("NAME", NAMES)
@@ -25,12 +30,20 @@ def test_the_shipped_adapter_matches_its_record(NAME: str) -> None:
     assert sha256_file(adapter) == record["sha256"], "the adapter is the one measured"
     assert base.name == record["base_model"]
     assert record["recipe"]["config"]["base_model"] == model.base
-    recipe = record["dataset"]["recipe"]
-    # A merged dataset (round 4) names its sources' recipes; each asked brief questions.
-    for made in recipe.get("sources", [{"recipe": recipe}]):
-        assert made["recipe"]["description"] == "brief"
+    # A merged dataset (rounds 4 and 9) names its sources' recipes, merges among them; each
+    # build asked brief questions.
+    builds, recipes = 0, [record["dataset"]["recipe"]]
+    while recipes:
+        recipe = recipes.pop()
+        if "sources" in recipe:
+            recipes += [source["recipe"] for source in recipe["sources"]]
+        else:
+            assert recipe["description"] == "brief"
+            builds += 1
+    assert builds >= 1
 
 
+# Round 9 was trained on from round 6, which dilu does not ship (docs/distill.md, "Round 6").
 @pytest.mark.parametrize(("EARLIER", "LATER"), [(NAMES[0], NAMES[1]), (NAMES[1], NAMES[2])])
 def test_each_round_was_trained_on_from_the_adapter_dilu_ships_before_it(
     EARLIER: str, LATER: str

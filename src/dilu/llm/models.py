@@ -450,6 +450,14 @@ DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
                 description="SmolLM2-135M with the round-4 adapter: round 2 trained on for two "
                 "epochs over every round's DAgger data (docs/distill.md)",
             ),
+            DistilledModel(
+                name="smollm2-135m-driver-r9",
+                base="smollm2-135m",
+                adapter="smollm2-135m-driver-r9.gguf",
+                description="SmolLM2-135M with the round-9 adapter: round 6 trained on with "
+                "contrast scenes, the same scene on both sides of the teacher's lane-change "
+                "judgement (docs/distill.md)",
+            ),
         )
         if m.adapter_path.is_file()
     }
