@@ -336,12 +336,12 @@ def train(
     if config.init_adapter is not None:
         recipe["init_adapter_sha256"] = _init_digest(config.init_adapter)
     samples = read_samples(dataset, "train")
-    missing = sorted(set(config.source_repeats) - {s.source for s in samples})
+    sources = {s.source for s in samples}
+    missing = sorted(set(config.source_repeats) - sources)
     if missing:
-        sources = sorted({s.source for s in samples})
         raise ConfigError(
             f"source_repeats names {missing}, which no train sample of {dataset} has; "
-            f"its sources are {sources}"
+            f"its sources are {sorted(sources)}"
         )
     _claim(out_dir, recipe)
 
