@@ -279,12 +279,11 @@ def expert_samples(
         while limit is None or step < limit:
             action = expert.decide(scene).action
             episode.append(labelled(scene, action, source, seed, step))
-            pair = None
             key = f"contrast:{env.setting_name}:{seed}:{step}"
             if contrast and random.Random(key).random() < contrast:
                 pair = contrast_scene(scene, expert, action=action)
-            if pair is not None:
-                episode.append(labelled(*pair, f"{source}-contrast", seed, None))
+                if pair is not None:
+                    episode.append(labelled(*pair, f"{source}-contrast", seed, None))
             taken = action if driver is None else driver.decide(scene).action
             if explore and rng.random() < explore:
                 taken = rng.choice(sorted(scene.available_actions))
