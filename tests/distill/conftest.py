@@ -1,4 +1,5 @@
-"""A tiny randomly initialised model in GGUF, built once per session, for the distillation tests."""
+"""A tiny randomly initialised model in GGUF and an adapter trained on it, built once per session,
+for the distillation tests."""
 
 import subprocess
 import sys
@@ -90,3 +91,34 @@ def teacher_dataset(tmp_path_factory):
         return folder
 
     return build
+
+
+@pytest.fixture(scope="session")
+def trained(teacher_dataset, tiny_base, tmp_path_factory):
+    """A dataset and an adapter of the tiny base exported from training on it."""
+    from dilu.distill import TrainingConfig, train
+    from dilu.distill.export import export_adapter
+
+    dataset = teacher_dataset([3200], [], max_steps=4)
+    root = tmp_path_factory.mktemp("blend")
+    config = TrainingConfig(
+        base_model=str(tiny_base),
+        lora_rank=4,
+        batch_size=2,
+        micro_batch=2,
+        epochs=1.0,
+        warmup_steps=1,
+        learning_rate=5e-2,
+        threads=1,
+        validation_samples=0,
+    )
+    train(dataset, root / "run", config)
+    out = root / "a.gguf"
+    export_adapter(root / "run", out)
+    return dataset, out
+
+
+@pytest.fixture(scope="session")
+def adapter(trained):
+    """The GGUF LoRA adapter of `trained`."""
+    return trained[1]

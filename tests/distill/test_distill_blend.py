@@ -6,40 +6,11 @@ import json
 import numpy as np
 import pytest
 
-from dilu.distill import TrainingConfig, blend_adapters, train
+from dilu.distill import blend_adapters
 from dilu.errors import ConfigError
 from dilu.types import GenerationSettings, Message
 
 pytestmark = pytest.mark.slow
-
-
-@pytest.fixture(scope="module")
-def trained(teacher_dataset, tiny_base, tmp_path_factory):
-    """A dataset and an adapter of the tiny base exported from training on it."""
-    from dilu.distill.export import export_adapter
-
-    dataset = teacher_dataset([3200], [], max_steps=4)
-    root = tmp_path_factory.mktemp("blend")
-    config = TrainingConfig(
-        base_model=str(tiny_base),
-        lora_rank=4,
-        batch_size=2,
-        micro_batch=2,
-        epochs=1.0,
-        warmup_steps=1,
-        learning_rate=5e-2,
-        threads=1,
-        validation_samples=0,
-    )
-    train(dataset, root / "run", config)
-    out = root / "a.gguf"
-    export_adapter(root / "run", out)
-    return dataset, out
-
-
-@pytest.fixture(scope="module")
-def adapter(trained):
-    return trained[1]
 
 
 def _deltas(path):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from dilu._io import sha256_file
@@ -70,5 +72,37 @@ def test_the_distilled_model_answers_a_brief_question_with_a_decision(NAME: str)
         assert decision.status is DecodeStatus.PARSED, decision.raw_text
         assert decision.action in scene.available_actions
         assert decision.raw_text.rstrip().splitlines()[-1].startswith("Final decision:")
+    finally:
+        llm.close()
+
+
+@pytest.mark.llama
+@pytest.mark.slow
+def test_the_merged_variant_is_derived_once_into_the_cache_and_drives(tmp_path) -> None:
+    from dilu.llm.llama_cpp import LlamaCppClient
+
+    model = DISTILLED_MODELS["smollm2-135m-driver-r9-q8"]
+    assert model.merged == "q8_0" and model.adapter == DISTILLED_MODELS[NAMES[-1]].adapter
+    path, adapter = model.files(cache_dir=tmp_path)
+    assert adapter is None and path == tmp_path / "smollm2-135m-driver-r9-q8.gguf"
+    record = json.loads(path.with_suffix(".json").read_text())
+    assert record["adapter_sha256"] == model.record()["sha256"]
+    assert record["sha256"] == sha256_file(path)
+    made = path.stat().st_mtime_ns
+    assert model.files(cache_dir=tmp_path)[0].stat().st_mtime_ns == made, "derived once"
+    # A record of another adapter (an upgraded dilu) makes it derive the file again.
+    path.with_suffix(".json").write_text(json.dumps({**record, "adapter_sha256": "0" * 64}))
+    model.files(cache_dir=tmp_path)
+    assert json.loads(path.with_suffix(".json").read_text()) == record
+
+    llm = LlamaCppClient(str(path), n_threads=1, max_tokens=48)
+    try:
+        assert llm.lora_path is None
+        agent = DriverAgent(llm, None, few_shot=0, prompt=PromptStyle(description="brief"))
+        with HighwayEnvironment("lane-4-density-2") as env:
+            scene = env.reset(3102)
+            decision = agent.decide(scene)
+        assert decision.status is DecodeStatus.PARSED, decision.raw_text
+        assert decision.action in scene.available_actions
     finally:
         llm.close()

@@ -191,6 +191,26 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     ex.set_defaults(func=_export)
 
+    ma = actions.add_parser(
+        "merge-adapter",
+        help="merge a GGUF LoRA adapter into its base model: one GGUF file that decides faster",
+    )
+    ma.add_argument("adapter", help="a GGUF LoRA adapter, or a distilled model's name")
+    ma.add_argument("out", type=Path, help="the merged .gguf model to write")
+    ma.add_argument(
+        "--base",
+        default=None,
+        help="packaged model name or GGUF path (default: a distilled model's own base, "
+        "else smollm2-135m)",
+    )
+    ma.add_argument(
+        "--outtype",
+        choices=["q8_0", "f16", "f32"],
+        default="q8_0",
+        help="the merged weights' type (default q8_0: llama.cpp's fast CPU kernels)",
+    )
+    ma.set_defaults(func=_merge_adapter)
+
     bl = actions.add_parser(
         "blend",
         help="write the weighted sum of LoRA adapters as one adapter (weight-space blend)",
@@ -447,6 +467,25 @@ def _export(args: argparse.Namespace) -> int:
     if args.check:
         agreement = check_agreement(args.run, args.out, dataset=args.dataset, limit=args.check)
         print(json.dumps(agreement.model_dump(), indent=2), file=sys.stdout)
+    return 0
+
+
+def _merge_adapter(args: argparse.Namespace) -> int:
+    from dilu.llm.merge_adapter import merge_adapter
+    from dilu.llm.models import DISTILLED_MODELS, resolve_model_path
+
+    adapter, base = args.adapter, args.base
+    if adapter in DISTILLED_MODELS:
+        model = DISTILLED_MODELS[adapter]
+        adapter, base = model.adapter_path, base or model.base
+    merged = merge_adapter(
+        resolve_model_path(base or "smollm2-135m"), adapter, args.out, outtype=args.outtype
+    )
+    print(
+        f"wrote {merged.path} ({merged.size / 1e6:.1f} MB, sha256 {merged.sha256[:12]}): "
+        f"{merged.merged_tensors} weights took the rank-{merged.rank} update x {merged.scale:g}; "
+        f"load it with --model-path {merged.path}"
+    )
     return 0
 
 

@@ -23,8 +23,8 @@ from pydantic import BaseModel, ConfigDict
 
 from dilu._io import atomic_path, atomic_write_text, sha256_file
 from dilu.distill.export import _read_json
-from dilu.distill.gguf_lora import GgufLora, _gguf, read_gguf_lora
 from dilu.errors import ConfigError
+from dilu.llm.gguf_lora import GgufLora, _gguf, read_gguf_lora
 
 __all__ = ["BlendRecord", "BlendSource", "blend_adapters"]
 

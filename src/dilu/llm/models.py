@@ -372,6 +372,9 @@ class DistilledModel:
         description: one line for listings and docs.
         trained_style: the scene description style of the questions it was trained on.
         trained_shots: the examples per question it was trained with.
+        merged: ``None`` to apply the adapter at load; a tensor type (``"q8_0"``) to merge
+            it into the base once, on first use, into one GGUF file in the model cache
+            (`model_cache_dir`), which llama.cpp runs faster (`dilu.llm.merge_adapter`).
     """
 
     name: str
@@ -380,6 +383,7 @@ class DistilledModel:
     description: str
     trained_style: str = "brief"
     trained_shots: int = 0
+    merged: str | None = None
 
     def mismatch(self, style: str, shots: int) -> str | None:
         """Say how asking with ``style`` and ``shots`` departs from training, if it does."""
@@ -401,11 +405,17 @@ class DistilledModel:
         """Where the adapter's file sits, in this installation's ``dilu/llm/adapters/``."""
         return _ADAPTERS / self.adapter
 
-    def files(self) -> tuple[Path, Path]:
-        """The base model's file and the adapter's, both checked.
+    def files(self, cache_dir: Path | None = None) -> tuple[Path, Path | None]:
+        """The model file to load and the adapter to apply at load, all checked.
+
+        Without `merged` these are the base model's file and the adapter's. With it, the
+        merged file (derived into ``cache_dir``, default `model_cache_dir`, on first use)
+        and ``None``.
 
         Raises:
-            ModelFileError: the base model's package is missing or an adapter file is damaged.
+            ModelFileError: the base model's package is missing, an adapter file is damaged,
+                or the merged file cannot be written.
+            MissingDependencyError: merging needs the ``gguf`` package.
         """
         checked = check_gguf(self.adapter_path)
         expected = self.record()["bytes"]
@@ -415,7 +425,46 @@ class DistilledModel:
                 f"{checked} is {size} bytes, but its record says {expected}: the "
                 "installation is damaged; reinstall dilu"
             )
-        return packaged_model_path(self.base), checked
+        base = packaged_model_path(self.base, cache_dir=cache_dir)
+        if self.merged is None:
+            return base, checked
+        return self._merged_file(base, cache_dir or model_cache_dir(), self.merged), None
+
+    def _merged_file(self, base: Path, cache_dir: Path, outtype: str) -> Path:
+        """The merged file in ``cache_dir``, derived again if it is not this adapter's."""
+        from dilu.llm.merge_adapter import merge_adapter
+
+        target = cache_dir / f"{self.name}.gguf"
+        record = target.with_suffix(".json")
+        wanted = {
+            "base": base.name,
+            "base_bytes": base.stat().st_size,
+            "adapter": self.adapter,
+            "adapter_sha256": self.record()["sha256"],
+            "outtype": outtype,
+        }
+        try:
+            known = json.loads(record.read_text()) if target.is_file() else None
+        except (OSError, ValueError):
+            known = None
+        if (
+            isinstance(known, dict)
+            and {k: known.get(k) for k in wanted} == wanted
+            and known.get("size") == target.stat().st_size
+        ):
+            return target
+        logger.info("merging %s into %s, once, into %s", self.adapter, base.name, target)
+        merged = merge_adapter(base, self.adapter_path, target, outtype=outtype)
+        try:
+            with atomic_write(record) as fh:
+                payload = {**wanted, "size": merged.size, "sha256": merged.sha256}
+                fh.write(json.dumps(payload, indent=1).encode())
+        except OSError as exc:
+            raise ModelFileError(
+                f"could not write {record}: {exc}; check free disk space, or set "
+                f"{MODEL_DIR_ENV} to a writable folder"
+            ) from exc
+        return target
 
     def record(self) -> dict[str, Any]:
         """The adapter's record: hashes, training recipe and report, dataset balance."""
@@ -457,6 +506,15 @@ DISTILLED_MODELS: Mapping[str, DistilledModel] = MappingProxyType(
                 description="SmolLM2-135M with the round-9 adapter: round 6 trained on with "
                 "contrast scenes, the same scene on both sides of the teacher's lane-change "
                 "judgement (docs/distill.md)",
+            ),
+            DistilledModel(
+                name="smollm2-135m-driver-r9-q8",
+                base="smollm2-135m",
+                adapter="smollm2-135m-driver-r9.gguf",
+                description="smollm2-135m-driver-r9 with its adapter merged into the base, "
+                "every weight in Q8_0 (145 MB, derived on first use): faster decisions "
+                '(docs/distill.md, "A merged model")',
+                merged="q8_0",
             ),
         )
         if m.adapter_path.is_file()
