@@ -104,3 +104,32 @@ def test_cli_errors_are_clear(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     assert "no agents named ['nobody']" in capsys.readouterr().err
     assert main(["eval", str(good), "--workers", "0"]) == 2
     assert "--workers must be at least 1" in capsys.readouterr().err
+
+
+def test_running_one_agent_into_a_folder_keeps_the_others_in_its_report(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = tmp_path / "two.json"
+    config.write_text(
+        json.dumps(
+            {
+                "name": "two",
+                "baselines": ["idle", "teacher"],
+                "plots": False,
+                "runner": {"kind": "sequential"},
+                "settings": ["lane-3-density-1"],
+                "seeds": [7],
+                "env_id": "highway-fast-v0",
+                "max_steps": 1,
+            }
+        )
+    )
+    out = tmp_path / "run"
+    for agent in ("always-idle", "teacher"):
+        assert main(["eval", str(config), "--out", str(out), "--agents", agent, "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "1 episodes run now, 2 in the report" in printed
+    report = (out / "report.md").read_text()
+    assert "| always-idle |" in report and "| teacher |" in report
+    summaries = json.loads((out / "report.json").read_text())["summaries"]
+    assert sorted(s["agent"]["name"] for s in summaries) == ["always-idle", "teacher"]

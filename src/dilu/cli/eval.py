@@ -48,7 +48,8 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         nargs="+",
         default=None,
         metavar="NAME",
-        help="run only these agents (baselines included), e.g. to run cheap ones first",
+        help="run only these agents (baselines included), e.g. to run cheap ones first; the "
+        "report still covers every agent the output folder records",
     )
     p.add_argument(
         "--settings",

@@ -195,8 +195,8 @@ def run_experiment(
         runner: overrides the config's runner kind.
         workers: overrides the config's worker count.
         threads: overrides the config's threads per process.
-        agents: run only the agents (baselines included) with these names; the
-            report then covers only them.
+        agents: run only the agents (baselines included) with these names; the report
+            covers them and every other agent of the config that ``output`` records.
         run: with ``False``, run nothing: report (and plot) what ``output`` holds.
         progress: called with each new record.
         reuse_from: results directories of earlier runs: the episodes they hold of an
@@ -249,6 +249,23 @@ def run_experiment(
         run=run,
         progress=progress,
     )
+    if agents is not None:
+        # Running some agents into a results directory must not drop the others from its
+        # report: it covers every agent of the config that the directory records.
+        recorded = {name for name, _, _ in run_dir.episodes.load()}
+        shown = [s for s in select_agents(config)[0] if s.name in recorded or s in specs]
+        if len(shown) > len(specs):
+            report = evaluate(
+                shown,
+                config.resolved_settings(),
+                config.seeds,
+                max_steps=config.max_steps,
+                runner=chosen,
+                output=run_dir.root,
+                detail=config.detail,
+                notes=notes,
+                run=False,
+            )
     report.notes.extend(c.note() for c in copied_in(report.records))
     if config.plots:
         try:

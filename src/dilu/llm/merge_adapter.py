@@ -126,7 +126,8 @@ def merge_adapter(
                     f"but the weight in {base_path} is {weight.shape[0]} x {weight.shape[1]}; "
                     "merge it into the base model it was trained on"
                 )
-            weight = weight + np.float32(scale) * (b @ a)  # a new array: F32 data is a read-only map
+            # A new array: an F32 tensor's data is a read-only map of the file.
+            weight = weight + np.float32(scale) * (b @ a)
             if outtype == "q8_0" and weight.shape[-1] % 32:
                 raise ConfigError(
                     f"{t.name!r} has rows of {weight.shape[-1]} values, which Q8_0 blocks of "
