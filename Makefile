@@ -7,10 +7,11 @@ ARGS ?=
 .PHONY: drive test lint docs
 
 # The main job drives with the distilled student (docs/distill.md): SmolLM2-135M and the
-# round-4 adapter dilu ships, asked the brief 0-shot question it was trained on. It completes
-# more protocol episodes than rounds 1 and 2 and than `dilu drive`'s own defaults (Gemma 3
-# 270M, 3 shots) with a tenth of the prompt; `make drive DRIVER=` drives with those defaults.
-DRIVER ?= --model-path smollm2-135m-driver-r9 --description brief --few-shot 0
+# round-9 adapter dilu ships, merged into the model once on first use (Q8_0, about 15 s),
+# asked the brief 0-shot question it was trained on. It completes more protocol episodes than
+# `dilu drive`'s own defaults (Gemma 3 270M, 3 shots) with a tenth of the prompt, at under a
+# second a decision; `make drive DRIVER=` drives with those defaults.
+DRIVER ?= --model-path smollm2-135m-driver-r9-q8 --description brief --few-shot 0
 
 drive:
 	@scripts/bootstrap run

@@ -8,6 +8,8 @@ median of a few repeats. Run it next to a latency measurement to turn seconds in
 Run from the repository root:
     python -m benchmarks.llama_speed --model smollm2-135m --threads 1 2
     python -m benchmarks.llama_speed --model gemma3-270m --threads 1
+    python -m benchmarks.llama_speed --model smollm2-135m-driver-r9 --threads 2   # with its adapter
+    python -m benchmarks.llama_speed --model smollm2-135m-driver-r9-q8 --threads 2  # merged
 """
 
 from __future__ import annotations
@@ -18,14 +20,17 @@ import time
 from collections.abc import Sequence
 
 
-def measure(model: str, threads: int, prompt_tokens: int, generated: int, repeats: int):
+def measure(model: str, threads: int, prompt_tokens: int, generated: int, repeats: int, lora=None):
     """Median (prompt tok/s, generated tok/s) of `repeats` runs of one model at `threads`."""
     from llama_cpp import Llama
 
-    from dilu.llm.models import resolve_model_path
+    from dilu.llm.models import resolve_model_files
 
+    path, adapter = resolve_model_files(model)  # a distilled name brings its adapter
+    adapter = lora or adapter
     llm = Llama(
-        str(resolve_model_path(model)),
+        str(path),
+        lora_path=str(adapter) if adapter else None,
         n_threads=threads,
         n_ctx=prompt_tokens + generated + 64,
         verbose=False,
@@ -51,7 +56,10 @@ def measure(model: str, threads: int, prompt_tokens: int, generated: int, repeat
 
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default="smollm2-135m", help="packaged model name or GGUF path")
+    ap.add_argument(
+        "--model", default="smollm2-135m", help="packaged or distilled model name, or GGUF path"
+    )
+    ap.add_argument("--lora", default=None, help="a GGUF LoRA adapter applied at load")
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--prompt-tokens", type=int, default=256)
     ap.add_argument("--generated", type=int, default=48)
@@ -60,7 +68,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     print(f"| model | threads | prompt tok/s ({args.prompt_tokens}) | generated tok/s |")
     print("|---|---|---|---|")
     for threads in args.threads:
-        prompt, gen = measure(args.model, threads, args.prompt_tokens, args.generated, args.repeats)
+        prompt, gen = measure(
+            args.model, threads, args.prompt_tokens, args.generated, args.repeats, args.lora
+        )
         print(f"| {args.model} | {threads} | {prompt:.0f} | {gen:.1f} |", flush=True)
     return 0
 

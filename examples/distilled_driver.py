@@ -1,8 +1,8 @@
 """The distilled student dilu ships, from Python: what `make drive` does, optionally guarded.
 
-`smollm2-135m-driver-r9` is SmolLM2-135M with a LoRA adapter trained on the rule-based
+`smollm2-135m-driver-r9-q8` is SmolLM2-135M with a LoRA adapter trained on the rule-based
 teacher's decisions and then, over more rounds, on the scenes its own driving led to and
-on contrast scenes (docs/distill.md). It
+on contrast scenes (docs/distill.md), merged into the model's weights on first use. It
 was trained on brief 0-shot questions, so it is asked them: no memory,
 `PromptStyle(description="brief")`. With `--safety strict` the
 teacher's physics check reviews each proposed action and replaces the unsafe ones.
@@ -24,7 +24,7 @@ parser.add_argument("--safety", choices=["none", "plain", "strict"], default="no
 args = parser.parse_args()
 
 guard = None if args.safety == "none" else SafetyGuard(strict=args.safety == "strict")
-llm = LlamaCppClient("smollm2-135m-driver-r9", n_threads=1, max_tokens=48)
+llm = LlamaCppClient("smollm2-135m-driver-r9-q8", n_threads=1, max_tokens=48)
 agent = DriverAgent(llm, None, few_shot=0, prompt=PromptStyle(description="brief"), safety=guard)
 
 with HighwayEnvironment("lane-4-density-2") as env:
