@@ -65,15 +65,19 @@ def test_the_distilled_model_answers_a_brief_question_with_a_decision(NAME: str)
     llm = LlamaCppClient(NAME, n_threads=1, max_tokens=48)
     try:
         assert llm.lora_path is not None and llm.lora_path.name == f"{NAME}.gguf"
-        agent = DriverAgent(llm, None, few_shot=0, prompt=PromptStyle(description="brief"))
-        with HighwayEnvironment("lane-4-density-2") as env:
-            scene = env.reset(3102)
-            decision = agent.decide(scene)
-        assert decision.status is DecodeStatus.PARSED, decision.raw_text
-        assert decision.action in scene.available_actions
-        assert decision.raw_text.rstrip().splitlines()[-1].startswith("Final decision:")
+        _decides_on_a_brief_question(llm)
     finally:
         llm.close()
+
+
+def _decides_on_a_brief_question(llm) -> None:
+    agent = DriverAgent(llm, None, few_shot=0, prompt=PromptStyle(description="brief"))
+    with HighwayEnvironment("lane-4-density-2") as env:
+        scene = env.reset(3102)
+        decision = agent.decide(scene)
+    assert decision.status is DecodeStatus.PARSED, decision.raw_text
+    assert decision.action in scene.available_actions
+    assert decision.raw_text.rstrip().splitlines()[-1].startswith("Final decision:")
 
 
 @pytest.mark.llama
@@ -98,11 +102,6 @@ def test_the_merged_variant_is_derived_once_into_the_cache_and_drives(tmp_path) 
     llm = LlamaCppClient(str(path), n_threads=1, max_tokens=48)
     try:
         assert llm.lora_path is None
-        agent = DriverAgent(llm, None, few_shot=0, prompt=PromptStyle(description="brief"))
-        with HighwayEnvironment("lane-4-density-2") as env:
-            scene = env.reset(3102)
-            decision = agent.decide(scene)
-        assert decision.status is DecodeStatus.PARSED, decision.raw_text
-        assert decision.action in scene.available_actions
+        _decides_on_a_brief_question(llm)
     finally:
         llm.close()

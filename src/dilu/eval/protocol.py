@@ -236,36 +236,24 @@ def run_experiment(
         if isinstance(runner, Runner)
         else build_runner(RunnerSpec.model_validate({**config.runner.model_dump(), **overrides}))
     )
-    report = evaluate(
-        specs,
-        config.resolved_settings(),
-        config.seeds,
+    over_config = partial(
+        evaluate,
+        settings=config.resolved_settings(),
+        seeds=config.seeds,
         max_steps=config.max_steps,
         runner=chosen,
         output=run_dir.root,
         detail=config.detail,
-        videos=config.videos,
         notes=notes,
-        run=run,
-        progress=progress,
     )
+    report = over_config(specs, videos=config.videos, run=run, progress=progress)
     if agents is not None:
         # Running some agents into a results directory must not drop the others from its
         # report: it covers every agent of the config that the directory records.
         recorded = {name for name, _, _ in run_dir.episodes.load()}
         shown = [s for s in select_agents(config)[0] if s.name in recorded or s in specs]
         if len(shown) > len(specs):
-            report = evaluate(
-                shown,
-                config.resolved_settings(),
-                config.seeds,
-                max_steps=config.max_steps,
-                runner=chosen,
-                output=run_dir.root,
-                detail=config.detail,
-                notes=notes,
-                run=False,
-            )
+            report = over_config(shown, run=False)
     report.notes.extend(c.note() for c in copied_in(report.records))
     if config.plots:
         try:
