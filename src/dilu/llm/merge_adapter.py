@@ -81,8 +81,8 @@ def merge_adapter(
         ModelFileError: a file is not a GGUF file, or the merged file cannot be written.
         MissingDependencyError: the ``gguf`` package is missing.
     """
+    from dilu.llm.gguf_header import check_gguf
     from dilu.llm.gguf_lora import _gguf, read_gguf_lora
-    from dilu.llm.models import check_gguf
 
     gguf = _gguf()
     from gguf.quants import dequantize, quantize
