@@ -3,10 +3,11 @@
 llama.cpp applies an adapter given at load (``lora_path``) as two extra products per weight
 matrix, on every token. Merged, ``W + (alpha / rank) * B @ A`` is a plain weight again, and
 written in Q8_0 it uses llama.cpp's repacked CPU kernels, which the packaged SmolLM2's Q4_1
-does not: on this 2-core machine a round-9 decision took 0.90 s merged against 1.27 s with
-the adapter at load (docs/distill.md, "A merged model"). Q8_0 keeps each weight within
-about 1/250 of its block's largest, well inside the Q4_1 grid the base was trained on, so
-the merged model answers almost exactly as the adapter does (86 of 90 recorded decisions).
+does not: on this 2-core machine round 9's median decision took 0.82 s merged against
+1.32 s with the adapter at load (docs/distill.md, "A merged model"). Q8_0 keeps each weight
+within about 1/250 of its block's largest, well inside the Q4_1 grid the base was trained
+on, so the merged model answers almost exactly as the adapter does (86 of 90 recorded
+decisions the same).
 
 Only llama.cpp's own Python package (``gguf``) and numpy are used; no torch.
 """
@@ -14,7 +15,6 @@ Only llama.cpp's own Python package (``gguf``) and numpy are used; no torch.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -57,7 +57,6 @@ def merge_adapter(
     out: str | Path,
     *,
     outtype: str = "q8_0",
-    progress: Callable[[int, int], None] | None = None,
 ) -> MergedModel:
     """Write ``base`` with ``adapter``'s LoRA updates added to its weights, as one GGUF file.
 
@@ -72,7 +71,6 @@ def merge_adapter(
         adapter: a GGUF LoRA adapter (``dilu distill export``).
         out: the merged file to write; neither input may be it.
         outtype: the merged weights' type: ``q8_0`` (default), ``f16`` or ``f32``.
-        progress: called with (tensors done, tensors in all) as the weights are merged.
 
     Raises:
         ConfigError: ``outtype`` is unknown, ``out`` is one of the inputs, or the adapter
@@ -82,7 +80,7 @@ def merge_adapter(
         MissingDependencyError: the ``gguf`` package is missing.
     """
     from dilu.llm.gguf_header import check_gguf
-    from dilu.llm.gguf_lora import _gguf, read_gguf_lora
+    from dilu.llm.gguf_lora import _field, _gguf, read_gguf_lora
 
     gguf = _gguf()
     from gguf.quants import dequantize, quantize
@@ -95,8 +93,7 @@ def merge_adapter(
     qtype = getattr(gguf.GGMLQuantizationType, outtype.upper())
     lora = read_gguf_lora(adapter_path)
     base_reader = gguf.GGUFReader(base_path)
-    field = base_reader.fields.get("general.architecture")
-    arch = field.contents() if field is not None else None
+    arch = _field(base_reader, "general.architecture")
     if lora.architecture != arch:
         raise ConfigError(
             f"{adapter_path} is an adapter for {lora.architecture!r} models, but {base_path} "
@@ -116,7 +113,7 @@ def merge_adapter(
     scale = lora.alpha / rank
 
     written: list[tuple[str, np.ndarray, Any]] = []
-    for done, t in enumerate(base_reader.tensors, start=1):
+    for t in base_reader.tensors:
         if t.name in pairs:
             a, b = pairs[t.name]
             weight = np.asarray(dequantize(t.data, t.tensor_type), dtype=np.float32)
@@ -137,14 +134,11 @@ def merge_adapter(
             written.append((t.name, data, qtype))
         else:
             written.append((t.name, t.data, t.tensor_type))
-        if progress is not None:
-            progress(done, len(base_reader.tensors))
 
-    writer_kw: dict[str, Any] = {"arch": arch, "endianess": base_reader.endianess}
     out_path.parent.mkdir(parents=True, exist_ok=True)
     try:
         with atomic_path(out_path) as tmp:
-            writer = gguf.GGUFWriter(tmp, **writer_kw)
+            writer = gguf.GGUFWriter(tmp, arch, endianess=base_reader.endianess)
             _copy_metadata(gguf, base_reader, writer)
             writer.add_string("dilu.merged_adapter.name", adapter_path.name)
             writer.add_string("dilu.merged_adapter.sha256", sha256_file(adapter_path))

@@ -187,6 +187,25 @@ _Q4_EMBEDDING_SHA256 = "a2aebe9f14d3f8031ce8ec04719f7704b36aa5916274525e98cd20f9
 """The derived file as llama-cpp-python 0.3.38 writes it (the one docs/embedded-llm.md measured)."""
 
 
+def _recorded(target: Path, wanted: Mapping[str, Any]) -> dict[str, Any] | None:
+    """The ``.json`` record beside a derived file, if it has ``wanted``'s values and the size.
+
+    ``None`` when the file or its record is missing, unreadable or of another derivation:
+    the file is then derived again.
+    """
+    try:
+        known = json.loads(target.with_suffix(".json").read_text()) if target.is_file() else None
+    except (OSError, ValueError):
+        return None
+    if (
+        isinstance(known, dict)
+        and all(known.get(k) == v for k, v in wanted.items())
+        and known.get("size") == target.stat().st_size
+    ):
+        return known
+    return None
+
+
 def _locate_gemma3_q4_embedding(model: PackagedModel, cache_dir: Path, verify: bool) -> Path:
     """Gemma 3 270M with its token embedding (also its output matrix) requantised to Q4_0.
 
@@ -197,11 +216,8 @@ def _locate_gemma3_q4_embedding(model: PackagedModel, cache_dir: Path, verify: b
     base = PACKAGED_MODELS["gemma3-270m"].path(cache_dir, verify=verify)
     target = cache_dir / model.filename
     record = target.with_suffix(".json")
-    try:
-        known = json.loads(record.read_text()) if target.is_file() else None
-    except (OSError, ValueError):
-        known = None
-    if isinstance(known, dict) and known.get("size") == target.stat().st_size:
+    known = _recorded(target, {})
+    if known is not None:
         if verify:
             _check_hash(target, str(known.get("sha256")), "delete it and it is derived again")
         return target
@@ -394,15 +410,7 @@ class DistilledModel:
             "adapter_sha256": self.record()["sha256"],
             "outtype": outtype,
         }
-        try:
-            known = json.loads(record.read_text()) if target.is_file() else None
-        except (OSError, ValueError):
-            known = None
-        if (
-            isinstance(known, dict)
-            and {k: known.get(k) for k in wanted} == wanted
-            and known.get("size") == target.stat().st_size
-        ):
+        if _recorded(target, wanted) is not None:
             return target
         logger.info("merging %s into %s, once, into %s", self.adapter, base.name, target)
         merged = merge_adapter(base, self.adapter_path, target, outtype=outtype)
